@@ -285,7 +285,7 @@ def noise_variance(img):
     r = cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REPLICATE)[1:-1, 1:-1]
     if r.size == 0:
         return 0.0
-    sigma = np.sqrt(np.pi / 2.0) / 6.0 * float(np.mean(np.abs(r)))
+    sigma = np.sqrt(np.pi / 2.0) / 6.0 * cv2.norm(r, cv2.NORM_L1) / r.size
     return sigma * sigma
 
 
@@ -530,10 +530,10 @@ def _flow_full(a, b, levels, o, stats=None):
             two, four, l0 = np.float32(2.0), np.float32(4.0), np.float32(o["lambda_0"])
             vpx, vpy = vx * two, vy * two
             P = (c11 * four + l0, c12 * four, c22 * four + l0)
-        bl = pb[l]
+        photo = None
         if o["normalize"] and (gain != 1.0 or offset != 0.0):
             off = offset if (not laplacian or l == nl - 1) else 0.0   # band-pass levels have no DC
-            bl = cv2.addWeighted(bl, 1.0 / gain, bl, 0.0, -off / gain)
+            photo = (1.0 / gain, -off / gain)        # b ≈ (b_raw - off)/gain, applied in _level
         k = warps[min(l, len(warps) - 1)]
         sg = sigmas[min(l, len(sigmas) - 1)]
         # λft of this level: the per-pixel variance of the measured (pyramid-filtered, prefiltered)
@@ -541,9 +541,9 @@ def _flow_full(a, b, levels, o, stats=None):
         lam_l = lam_ft * _noise_gain(l, laplacian and l < nl - 1, o["deriv"])
         # Edge-aware window on the finest levels: guided by prev's Gaussian level on the solution grid.
         sr = o["edge"][min(l, len(o["edge"]) - 1)]
-        vx, vy, c11, c12, c22 = _level(pa[l], bl, vpx, vpy, P, k, sg, np.float32(lam_l), o,
+        vx, vy, c11, c12, c22 = _level(pa[l], pb[l], vpx, vpy, P, k, sg, np.float32(lam_l), o,
                                        stride=1 << (g - l), calibrate=l < o["calibrated"],
-                                       guide=None if sr is None else gauss[g], edge=sr)
+                                       guide=None if sr is None else gauss[g], edge=sr, photo=photo)
         sgrid = g
     if sgrid != 0:      # E to full resolution, both fields in one call per grid
         flow, cov = cv2.merge([vx, vy]), cv2.merge([c11, c12, c22])
@@ -572,6 +572,27 @@ def _compose(gain, offset, fit):
     return float(np.clip(gain * g2, 0.5, 2.0)), offset + gain * o2
 
 
+def _quantiles(x, qs):
+    """``np.quantile(x, qs)`` (linear interpolation) by one partial sort: a tenth of its overhead."""
+    x = np.asarray(x).ravel()
+    n = x.size
+    pos = [q * (n - 1) for q in qs]
+    lo = [int(np.floor(p)) for p in pos]
+    kth = sorted({k for l in lo for k in (l, min(l + 1, n - 1))})
+    part = np.partition(x, kth)
+    return np.array([float(part[l]) + (p - l) * (float(part[min(l + 1, n - 1)]) - float(part[l]))
+                     for p, l in zip(pos, lo)])
+
+
+def _median(x):
+    """``np.median`` of an array by one partial sort (its overhead dominates on small arrays)."""
+    x = np.asarray(x).ravel()
+    n = x.size
+    k = [(n - 1) // 2, n // 2]
+    part = np.partition(x, k)
+    return 0.5 * (float(part[k[0]]) + float(part[k[1]]))
+
+
 def _photometric_fit(a, b):
     """Robust global gain/offset ``b ≈ g·a + o`` from the two frames' intensity distributions.
 
@@ -579,8 +600,8 @@ def _photometric_fit(a, b):
     so the fit needs no alignment: ``g`` is the ratio of inter-quartile ranges, ``o`` matches the
     medians.  Returns None when a frame has no contrast.
     """
-    qa = np.percentile(a, (25, 50, 75))
-    qb = np.percentile(b, (25, 50, 75))
+    qa = _quantiles(a, (0.25, 0.5, 0.75))
+    qb = _quantiles(b, (0.25, 0.5, 0.75))
     ra, rb = qa[2] - qa[0], qb[2] - qb[0]
     if ra < 1e-3 or rb < 1e-3:
         return None
@@ -588,7 +609,30 @@ def _photometric_fit(a, b):
     return g, float(qb[1] - g * qa[1])
 
 
-def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, guide=None, edge=None):
+def _drop_outside(wg, mx, my, vx, vy):
+    """Zero the weights ``wg`` of pixels whose warped position (``mx``, ``my``) leaves the frame.
+
+    Only border strips as wide as the largest motion can leave it: the maps are the pixel grid plus
+    E(v), and E's weights are positive and sum to one, so ``|E v| <= max |v|`` on the solution grid
+    (``vx``, ``vy``).  Testing those strips is the same result as testing every pixel, at a fraction
+    of the cost.
+    """
+    h, w = wg.shape
+    r = int(np.ceil(max(float(np.max(np.abs(vx))), float(np.max(np.abs(vy)))))) + 1
+    if 2 * r >= min(h, w):
+        strips = ((slice(None), slice(None)),)
+    else:
+        strips = ((slice(0, r), slice(None)), (slice(h - r, h), slice(None)),
+                  (slice(r, h - r), slice(0, r)), (slice(r, h - r), slice(w - r, w)))
+    for sl in strips:
+        x, y = mx[sl], my[sl]
+        out = (x < 0.0) | (x > w - 1) | (y < 0.0) | (y > h - 1)
+        if out.any():
+            wg[sl][out] = 0.0
+
+
+def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, guide=None, edge=None,
+           photo=None):
     """Iterated Kalman update (Eq. 3.11–3.13) at one pyramid level.
 
     ``a``, ``b``: the level's images; ``vpx, vpy, P``: the prediction E v̂ and Λ' (Eq. 3.10) on the
@@ -662,13 +706,15 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
     q11, q12, q22 = _inv2(*P)
     qv1 = q11 * vpx + q12 * vpy
     qv2 = q12 * vpx + q22 * vpy
-    ax = cv2.sepFilter2D(a, -1, dk, pk, borderType=_BORDER)
-    ay = cv2.sepFilter2D(a, -1, pk, dk, borderType=_BORDER)
-    as2 = cv2.sepFilter2D(a, -1, pk2, pk, borderType=_BORDER)
     gx, gy = _grid(h, w)
     vx, vy = vpx, vpy
-    c4ft = 4.0 * float(lam_ft)
     beta = np.float32(o["coupling"])
+    # Photometric correction of the next frame, b ≈ (b_raw - offset)/gain, applied after the warp
+    # (the bicubic weights sum to one, so warping commutes with it) inside the sums below: free.
+    ig, io = (1.0, 0.0) if photo is None else photo
+    # Eq. 3.5's weight nwin/(λv‖2f_s‖² + 4λft) as (nwin/λv)/(‖2f_s‖² + 4λft/λv): one operation less.
+    if lam_v > 0:
+        wnum, wadd = np.float32(nwin / lam_v), np.float32(4.0 * float(lam_ft) / lam_v)
 
     def solve(j11, j12, j22, m1, m2):
         # Eq. 3.12: posterior information = data information + prior information Λ'^-1;
@@ -683,37 +729,43 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
         # Eq. 3.7 / 3.11: warp the next frame back by the current estimate (bicubic, §7.1).
         mx, my = cv2.add(gx, fvx), cv2.add(gy, fvy)
         bw = cv2.remap(b, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-        fx = ax + cv2.sepFilter2D(bw, -1, dk, pk, borderType=_BORDER)      # 2 f_x
-        fy = ay + cv2.sepFilter2D(bw, -1, pk, dk, borderType=_BORDER)      # 2 f_y
-        nft = as2 - cv2.sepFilter2D(bw, -1, pk2, pk, borderType=_BORDER)   # -2 f_t (prefiltered)
+        # Symmetric gradient and temporal derivative from two images instead of four filterings:
+        # the filters are linear, so 2 f_s = D(a + b_w) and -2 f_t = 2P(a - b_w).
+        s = cv2.addWeighted(a, 1.0, bw, ig, io)
+        fx = cv2.sepFilter2D(s, -1, dk, pk, borderType=_BORDER)        # 2 f_x
+        fy = cv2.sepFilter2D(s, -1, pk, dk, borderType=_BORDER)        # 2 f_y
+        s = cv2.addWeighted(a, 1.0, bw, -ig, -io, dst=s)
+        nft = cv2.sepFilter2D(s, -1, pk2, pk, borderType=_BORDER)      # -2 f_t (prefiltered)
         # Eq. 3.5: per-pixel weight 1/(λv‖f_s‖² + λft) (here with doubled f_s, f_t).
-        wg = fx * fx
-        wg += fy * fy
-        wg = cv2.addWeighted(wg, lam_v, wg, 0.0, c4ft)
-        np.divide(nwin, wg, out=wg)
+        wg = cv2.multiply(fx, fx)
+        cv2.accumulateProduct(fy, fy, wg)
+        if lam_v > 0:
+            np.add(wg, wadd, out=wg)
+            np.divide(wnum, wg, out=wg)
+        else:
+            wg[...] = np.float32(nwin / (4.0 * float(lam_ft)))
         if o["drop_outside"]:
             # Eq. 3.9: a pixel warped outside the next frame has no measured f_t (the warp only
             # replicates the border), so it contributes no constraint (weight 0) instead of a
-            # spurious one.  uint8 masks: cheaper than float comparisons.
-            out = cv2.bitwise_not(cv2.bitwise_and(cv2.inRange(mx, 0.0, float(w - 1)),
-                                                  cv2.inRange(my, 0.0, float(h - 1))))
-            cv2.subtract(wg, wg, dst=wg, mask=out)
-        wx = wg * fx
-        wy = wg * fy
+            # spurious one.
+            _drop_outside(wg, mx, my, vx, vy)
+        wx = cv2.multiply(wg, fx)
+        wy = cv2.multiply(wg, fy)
         # Eq. 3.6 windowed: J = Σ w f_s f_sᵀ.  Each pixel i was warped with its own v_i; its
         # constraint about the centre's velocity v is ft_i + f_s,i·(v - v_i).  Linearising the
         # neighbours fully about the centre (β = 1) is the constant-flow window: smooth but biased
         # where the flow varies; about their own v_i (β = 0) is unbiased but leaves high-frequency
         # errors undamped.  β blends: data term J v - m, m = Σ w f_s (β f_s·v_i - ft_i) + (1-β) J v.
-        g = fx * fvx
-        g += fy * fvy
-        g = cv2.scaleAdd(g, float(beta), nft)          # β f_s·v_i - f_t
+        g = cv2.multiply(fx, fvx)
+        cv2.accumulateProduct(fy, fvy, g)
+        g = cv2.scaleAdd(g, float(beta), nft, dst=g)    # β f_s·v_i - f_t
         last = it == nwarps - 1
-        prods = [wx * fx, wx * fy, wy * fy, wx * g, wy * g]
+        prods = [cv2.multiply(wx, fx), cv2.multiply(wx, fy), cv2.multiply(wy, fy), cv2.multiply(wx, g),
+                 cv2.multiply(wy, g)]
         if last and calibrate and o["misfit"]:
             # windowed Σ w ft² for the residual energy after the update (below)
-            sq = nft * nft
-            sq *= wg
+            sq = cv2.multiply(nft, nft)
+            np.multiply(sq, wg, out=sq)
             prods.append(sq)
         sums = wsum_many(prods)
         j11, j12, j22, m1, m2 = sums[:5]
@@ -766,7 +818,7 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
         # better than the median get at most _MISFIT_CAP times less noise.
         dx, dy = vx - v0x, vy - v0y         # (sfx, sfy hold Σ w f_s·(-f_t): signs below)
         chi = stt - 2.0 * (dx * sfx + dy * sfy) + dx * (j11 * dx + j12 * dy) + dy * (j12 * dx + j22 * dy)
-        med = float(np.median(chi[::4, ::4]))
+        med = _median(chi[::4, ::4])
         if med > 0:
             mf = np.minimum(np.float32(med) / np.maximum(chi, np.float32(1e-30)), np.float32(_MISFIT_CAP))
             sc = mf if sc is None else mf * sc
