@@ -106,6 +106,9 @@ __all__ = ["estimate_flow", "bayes_posterior", "kalman_scale_update", "derivativ
 
 #: Variance (px²) reported outside the ``roi`` box: "no information".
 ROI_VARIANCE = 1.0e4
+#: Margin around a ``roi`` box (in window σ, plus one coarsest-level pixel): the windows of its
+#: border pixels stay inside the processed region.
+_ROI_MARGIN = 3.0
 #: Smallest short side (px) of the coarsest pyramid level (DESIGN.md Flow API).
 MIN_LEVEL_SIDE = 16
 #: The misfit scale may also shrink the noise of windows fitting better than the median, by at most this factor.
@@ -201,6 +204,12 @@ def kalman_scale_update(v_coarse, cov_coarse, fx, fy, ft_warped, lambda_v, lambd
 # --------------------------------------------------------------------------------------------------
 
 def _as_unit_float(img, name):
+    """The validated image as float32 in [0, 1] (uint8 scaled by 1/255)."""
+    return _to_unit(_checked(img, name))
+
+
+def _checked(img, name):
+    """``img`` itself after the checks of DESIGN.md's Flow API (``ValueError`` otherwise)."""
     if not isinstance(img, np.ndarray):
         raise ValueError(f"{name} must be a numpy array, got {type(img).__name__}")
     if img.ndim != 2:
@@ -209,13 +218,20 @@ def _as_unit_float(img, name):
     if img.size == 0:
         raise ValueError(f"{name} is empty (shape {img.shape})")
     if img.dtype == np.uint8:
-        return img.astype(np.float32) * np.float32(1.0 / 255.0)
+        return img
     if img.dtype == np.float32:
         lo, hi = float(img.min()), float(img.max())
         if not (lo >= 0.0 and hi <= 1.0):   # also false for NaN
             raise ValueError(f"{name} is float32 but not finite in [0, 1] (min {lo}, max {hi})")
-        return np.ascontiguousarray(img)
+        return img
     raise ValueError(f"{name} must be uint8 or float32 in [0, 1], got dtype {img.dtype}")
+
+
+def _to_unit(img):
+    """A checked image (or a box of it) as float32 in [0, 1]."""
+    if img.dtype == np.uint8:
+        return cv2.multiply(img, 1.0 / 255.0, dtype=cv2.CV_32F)
+    return img
 
 
 def _check_roi(roi, w, h):
@@ -306,14 +322,16 @@ def estimate_flow(prev, next, levels=5, *, roi=None, **options):
     ``coupling``, ``correlation``, ``misfit``, ``calibrated``, ``strided``, ``stride``,
     ``normalize``, ``edge`` (σr of the edge-aware window, or per-level tuple; None = plain window),
     ``drop_outside``.  Unknown
-    options raise ``TypeError``; bad values ``ValueError``.  With a ``roi``
-    the image noise and the photometric gain still come from the whole frames.
+    options raise ``TypeError``; bad values ``ValueError``.  With a ``roi`` only the box plus a
+    margin is processed, so the cost scales with the box's area; the image noise and the
+    photometric gain still come from the whole frames (cheap whole-frame statistics, so that the
+    flow inside the box is that of a full-frame run).
 
     Returns ``flow`` (H, W, 2) float32 px with prev(x, y) ≈ next(x + u, y + v), and ``cov``
     (H, W, 3) float32 = (var_u, cov_uv, var_v) px², finite and positive-definite everywhere.
     """
-    a = _as_unit_float(prev, "prev")
-    b = _as_unit_float(next, "next")
+    a = _checked(prev, "prev")
+    b = _checked(next, "next")
     if a.shape != b.shape:
         raise ValueError(f"prev and next differ in shape: {a.shape} vs {b.shape}")
     try:
@@ -325,7 +343,7 @@ def estimate_flow(prev, next, levels=5, *, roi=None, **options):
     o = _options(options)
     h, w = a.shape
     if roi is None:
-        return _flow_full(a, b, levels, o)
+        return _flow_full(_to_unit(a), _to_unit(b), levels, o)
 
     x0, y0, x1, y1 = _check_roi(roi, w, h)
     # Work on the box plus a margin, its origin aligned to the coarsest level's pixel grid so the
@@ -333,15 +351,23 @@ def estimate_flow(prev, next, levels=5, *, roi=None, **options):
     # (Aligned to the requested number of levels: the box plus margin may allow more levels than
     # the bare box, and a multiple of a larger power of two is aligned for every coarser grid.)
     step = 1 << (min(levels, num_levels((h, w), levels)) - 1)
-    margin = step + int(np.ceil(3 * max(o["sigma"])))
+    margin = step + int(np.ceil(_ROI_MARGIN * max(o["sigma"])))
     cx0 = max(0, (x0 - margin) // step * step)
     cy0 = max(0, (y0 - margin) // step * step)
     cx1, cy1 = min(w, x1 + margin), min(h, y1 + margin)
+    # The nuisance parameters (image noise, photometric gain) are properties of the frames, measured
+    # on the whole frames as a full-frame run does (so the flow inside the box is the same): the
+    # noise on the central quarter, the gain on Gaussian level 3 -- ~5 % of the box's flow cost.
+    a, b = _to_unit(a), _to_unit(b)
     f_c, c_c = _flow_full(a[cy0:cy1, cx0:cx1], b[cy0:cy1, cx0:cx1], levels, o, _frame_stats(a, b, o))
     flow = np.zeros((h, w, 2), np.float32)
-    cov = np.zeros((h, w, 3), np.float32)
-    cov[..., 0] = ROI_VARIANCE
-    cov[..., 2] = ROI_VARIANCE
+    cov = np.empty((h, w, 3), np.float32)
+    # "no information" (1e4, 0, 1e4) outside the box, written once (row copies of a template)
+    row = np.tile(np.array([ROI_VARIANCE, 0.0, ROI_VARIANCE], np.float32), (w, 1))
+    cov[:y0] = row
+    cov[y1:] = row
+    cov[y0:y1, :x0] = row[:x0]
+    cov[y0:y1, x1:] = row[x1:]
     sy, sx = slice(y0 - cy0, y1 - cy0), slice(x0 - cx0, x1 - cx0)
     flow[y0:y1, x0:x1] = f_c[sy, sx]
     cov[y0:y1, x0:x1] = c_c[sy, sx]
@@ -462,7 +488,9 @@ def _frame_stats(a, b, o, pa=None, pb=None):
     """Whole-frame nuisance parameters: λft (image noise) and the photometric gain/offset.
 
     Properties of the frames, not of the region the flow is computed in: with a ``roi`` they still
-    come from the whole frames, so the flow inside the box is that of a full-frame run.
+    come from the whole frames, so the flow inside the box is that of a full-frame run (measured:
+    from the box plus margin instead, the flow there moves by up to 0.055 px — λft's Immerkær
+    estimate and the quantile gain depend on the content).
     """
     h, w = a.shape
     lam_ft = o["lambda_ft"]
@@ -504,7 +532,8 @@ def _flow_full(a, b, levels, o, stats=None):
         for lv in (pa, pb):
             for l in range(nl - 1):
                 hh, ww = lv[l].shape
-                lv[l] = lv[l] - cv2.pyrUp(lv[l + 1], dstsize=(ww, hh))
+                e = cv2.pyrUp(lv[l + 1], dstsize=(ww, hh))
+                lv[l] = cv2.subtract(lv[l], e, dst=e)
     vx = vy = c11 = c12 = c22 = None
     warps, sigmas = o["warps"], o["sigma"]
     sgrid = None                     # index of the pyramid grid the current state lives on
