@@ -98,6 +98,8 @@ windows (one domain transform per level, up to four products a pass; uint8 range
 """
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import cv2
 
@@ -638,26 +640,47 @@ def _photometric_fit(a, b):
     return g, float(qb[1] - g * qa[1])
 
 
-def _drop_outside(wg, mx, my, vx, vy):
-    """Zero the weights ``wg`` of pixels whose warped position (``mx``, ``my``) leaves the frame.
+def _outside(mx, my, vx, vy):
+    """Pixels whose warped position (``mx``, ``my``) leaves the frame, as ``[(slice, mask), ...]``.
 
     Only border strips as wide as the largest motion can leave it: the maps are the pixel grid plus
     E(v), and E's weights are positive and sum to one, so ``|E v| <= max |v|`` on the solution grid
     (``vx``, ``vy``).  Testing those strips is the same result as testing every pixel, at a fraction
     of the cost.
     """
-    h, w = wg.shape
+    h, w = mx.shape
     r = int(np.ceil(max(float(np.max(np.abs(vx))), float(np.max(np.abs(vy)))))) + 1
-    if 2 * r >= min(h, w):
+    if 4 * r * (h + w) >= h * w:
         strips = ((slice(None), slice(None)),)
     else:
         strips = ((slice(0, r), slice(None)), (slice(h - r, h), slice(None)),
                   (slice(r, h - r), slice(0, r)), (slice(r, h - r), slice(w - r, w)))
+    res = []
     for sl in strips:
         x, y = mx[sl], my[sl]
         out = (x < 0.0) | (x > w - 1) | (y < 0.0) | (y > h - 1)
         if out.any():
-            wg[sl][out] = 0.0
+            res.append((sl, out))
+    return res
+
+
+_WORK = threading.local()
+
+
+def _workspace(h, w, n):
+    """``n`` float32 h×w scratch images, kept per thread and shape for the next call.
+
+    The level loop reuses them for its full-resolution intermediates (never for results it returns).
+    """
+    cache = getattr(_WORK, "images", None)
+    if cache is None:
+        cache = _WORK.images = {}
+    bufs = cache.get((h, w))
+    if bufs is None or len(bufs) < n:
+        if len(cache) > 12:          # e.g. a tracker's roi changing size: do not hoard memory
+            cache.clear()
+        bufs = cache[(h, w)] = [np.empty((h, w), np.float32) for _ in range(n)]
+    return bufs
 
 
 def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, guide=None, edge=None,
@@ -700,9 +723,6 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
                 x = cv2.pyrDown(x, dstsize=sz)
             return x
 
-        def wsum(x):   # normalised window average of the full-resolution products, on the grid
-            return wsum_grid(down(x))
-
         def up(x):     # E: solution grid -> the level's resolution
             for sz in sizes[-2::-1]:
                 x = cv2.pyrUp(x, dstsize=sz)
@@ -720,9 +740,7 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
         nwin = _dt_count(float(sig / stride)) * np.float32(stride * stride)
 
     def wsum_many(xs):
-        # one multi-channel window pass instead of one per product
-        if down is not None:
-            xs = [down(x) for x in xs]
+        # one multi-channel window pass instead of one per product (xs already on the grid)
         if dtf is not None:      # the domain transform takes at most 4 channels per call
             out = []
             for i in range(0, len(xs), 4):
@@ -753,49 +771,66 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
         r1, r2 = m1 + qv1, m2 + qv2
         return (i22 * r1 - i12 * r2) * inv, (i11 * r2 - i12 * r1) * inv, (i22 * inv, -i12 * inv, i11 * inv)
 
+    # Full-resolution scratch images of this level, reused by every warp (and every call: see
+    # _workspace): fewer large allocations and a smaller working set.
+    W = _workspace(h, w, 8)
+    # (and the half-resolution one of a two-step reduce)
+    half = None if (down is None or len(sizes) < 3) else _workspace(sizes[1][1], sizes[1][0], 1)[0]
     for it in range(nwarps):
         fvx, fvy = (vx, vy) if up is None else (up(vx), up(vy))
         # Eq. 3.7 / 3.11: warp the next frame back by the current estimate (bicubic, §7.1).
-        mx, my = cv2.add(gx, fvx), cv2.add(gy, fvy)
-        bw = cv2.remap(b, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        mx, my = cv2.add(gx, fvx, dst=W[0]), cv2.add(gy, fvy, dst=W[1])
+        bw = cv2.remap(b, mx, my, cv2.INTER_CUBIC, dst=W[2], borderMode=cv2.BORDER_REPLICATE)
+        # Eq. 3.9: a pixel warped outside the next frame has no measured f_t (the warp only
+        # replicates the border), so it contributes no constraint (weight 0, below) instead of a
+        # spurious one.
+        outside = _outside(mx, my, vx, vy) if o["drop_outside"] else ()
         # Symmetric gradient and temporal derivative from two images instead of four filterings:
         # the filters are linear, so 2 f_s = D(a + b_w) and -2 f_t = 2P(a - b_w).
-        s = cv2.addWeighted(a, 1.0, bw, ig, io)
-        fx = cv2.sepFilter2D(s, -1, dk, pk, borderType=_BORDER)        # 2 f_x
-        fy = cv2.sepFilter2D(s, -1, pk, dk, borderType=_BORDER)        # 2 f_y
-        s = cv2.addWeighted(a, 1.0, bw, -ig, -io, dst=s)
-        nft = cv2.sepFilter2D(s, -1, pk2, pk, borderType=_BORDER)      # -2 f_t (prefiltered)
+        s = cv2.addWeighted(a, 1.0, bw, ig, io, dst=W[0])
+        fx = cv2.sepFilter2D(s, -1, dk, pk, dst=W[3], borderType=_BORDER)        # 2 f_x
+        fy = cv2.sepFilter2D(s, -1, pk, dk, dst=W[4], borderType=_BORDER)        # 2 f_y
+        s = cv2.addWeighted(a, 1.0, bw, -ig, -io, dst=W[1])
+        nft = cv2.sepFilter2D(s, -1, pk2, pk, dst=W[5], borderType=_BORDER)      # -2 f_t (prefiltered)
         # Eq. 3.5: per-pixel weight 1/(λv‖f_s‖² + λft) (here with doubled f_s, f_t).
-        wg = cv2.multiply(fx, fx)
+        wg = cv2.multiply(fx, fx, dst=W[0])
         cv2.accumulateProduct(fy, fy, wg)
         if lam_v > 0:
             np.add(wg, wadd, out=wg)
             np.divide(wnum, wg, out=wg)
         else:
             wg[...] = np.float32(nwin / (4.0 * float(lam_ft)))
-        if o["drop_outside"]:
-            # Eq. 3.9: a pixel warped outside the next frame has no measured f_t (the warp only
-            # replicates the border), so it contributes no constraint (weight 0) instead of a
-            # spurious one.
-            _drop_outside(wg, mx, my, vx, vy)
-        wx = cv2.multiply(wg, fx)
-        wy = cv2.multiply(wg, fy)
+        for sl, out in outside:
+            wg[sl][out] = 0.0
+        wx = cv2.multiply(wg, fx, dst=W[1])
+        wy = cv2.multiply(wg, fy, dst=W[2])
         # Eq. 3.6 windowed: J = Σ w f_s f_sᵀ.  Each pixel i was warped with its own v_i; its
         # constraint about the centre's velocity v is ft_i + f_s,i·(v - v_i).  Linearising the
         # neighbours fully about the centre (β = 1) is the constant-flow window: smooth but biased
         # where the flow varies; about their own v_i (β = 0) is unbiased but leaves high-frequency
         # errors undamped.  β blends: data term J v - m, m = Σ w f_s (β f_s·v_i - ft_i) + (1-β) J v.
-        g = cv2.multiply(fx, fvx)
+        g = cv2.multiply(fx, fvx, dst=W[6])
         cv2.accumulateProduct(fy, fvy, g)
         g = cv2.scaleAdd(g, float(beta), nft, dst=g)    # β f_s·v_i - f_t
         last = it == nwarps - 1
-        prods = [cv2.multiply(wx, fx), cv2.multiply(wx, fy), cv2.multiply(wy, fy), cv2.multiply(wx, g),
-                 cv2.multiply(wy, g)]
+        pairs = [(wx, fx), (wx, fy), (wy, fy), (wx, g), (wy, g)]
         if last and calibrate and o["misfit"]:
-            # windowed Σ w ft² for the residual energy after the update (below)
-            sq = cv2.multiply(nft, nft)
-            np.multiply(sq, wg, out=sq)
-            prods.append(sq)
+            pairs.append((nft, nft))   # windowed Σ w ft² for the residual energy after the update (below)
+        if down is None:
+            prods = [cv2.multiply(p, q) for p, q in pairs]
+            if len(pairs) > 5:
+                np.multiply(prods[5], wg, out=prods[5])
+        else:
+            # each product straight down to the solution grid through one scratch image
+            prods = []
+            for i, (p, q) in enumerate(pairs):
+                x = cv2.multiply(p, q, dst=W[7])
+                if i == 5:
+                    np.multiply(x, wg, out=x)
+                x = cv2.pyrDown(x, dst=half, dstsize=sizes[1])
+                for sz in sizes[2:]:
+                    x = cv2.pyrDown(x, dstsize=sz)
+                prods.append(x)
         sums = wsum_many(prods)
         j11, j12, j22, m1, m2 = sums[:5]
         if len(sums) > 5:
