@@ -643,25 +643,36 @@ def _photometric_fit(a, b):
 def _outside(mx, my, vx, vy):
     """Pixels whose warped position (``mx``, ``my``) leaves the frame, as ``[(slice, mask), ...]``.
 
-    Only border strips as wide as the largest motion can leave it: the maps are the pixel grid plus
-    E(v), and E's weights are positive and sum to one, so ``|E v| <= max |v|`` on the solution grid
-    (``vx``, ``vy``).  Testing those strips is the same result as testing every pixel, at a fraction
-    of the cost.
+    Only border strips as wide as the motion towards that border can leave it: the maps are the
+    pixel grid plus E(v), and E's weights are positive and sum to one, so E v lies within
+    [min v, max v] of the solution grid (``vx``, ``vy``).  So only the left columns can leave on
+    the left (x < 0), and only if min vx < 0, and so on.  Testing those strips is the same result
+    as testing every pixel, at a fraction of the cost.
     """
     h, w = mx.shape
-    r = int(np.ceil(max(float(np.max(np.abs(vx))), float(np.max(np.abs(vy)))))) + 1
-    if 4 * r * (h + w) >= h * w:
-        strips = ((slice(None), slice(None)),)
-    else:
-        strips = ((slice(0, r), slice(None)), (slice(h - r, h), slice(None)),
-                  (slice(r, h - r), slice(0, r)), (slice(r, h - r), slice(w - r, w)))
+    lox, hix = cv2.minMaxLoc(vx)[:2]
+    loy, hiy = cv2.minMaxLoc(vy)[:2]
     res = []
-    for sl in strips:
-        x, y = mx[sl], my[sl]
-        out = (x < 0.0) | (x > w - 1) | (y < 0.0) | (y > h - 1)
-        if out.any():
-            res.append((sl, out))
+    for lo, hi, m, n in ((lox, hix, mx, w), (loy, hiy, my, h)):
+        mt = m if m is mx else m.T            # the axis of this coordinate last
+        if lo < 0.0:
+            k = min(n, int(np.ceil(-lo)) + 1)
+            out = mt[:, :k] < 0.0
+            if out.any():
+                res.append(((slice(None), slice(0, k)) if m is mx else (slice(0, k), slice(None)),
+                            out if m is mx else out.T))
+        if hi > 0.0:
+            k = min(n, int(np.ceil(hi)) + 1)
+            out = mt[:, n - k:] > n - 1
+            if out.any():
+                res.append(((slice(None), slice(n - k, n)) if m is mx else (slice(n - k, n), slice(None)),
+                            out if m is mx else out.T))
     return res
+
+
+def _channels(y):
+    """The channels of an (h, w, c) image as contiguous (h, w) arrays (one copy: faster than cv2.split)."""
+    return np.ascontiguousarray(y.transpose(2, 0, 1))
 
 
 _WORK = threading.local()
@@ -746,9 +757,9 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
             for i in range(0, len(xs), 4):
                 chunk = xs[i:i + 4]
                 y = dtf.filter(chunk[0] if len(chunk) == 1 else cv2.merge(chunk))
-                out += [y] if len(chunk) == 1 else list(cv2.split(y))
+                out += [y] if len(chunk) == 1 else list(_channels(y))
             return out
-        return cv2.split((wsum if down is None else wsum_grid)(cv2.merge(xs)))
+        return list(_channels((wsum if down is None else wsum_grid)(cv2.merge(xs))))
     # Prior information Λ'^-1 and Λ'^-1·E v̂ (closed-form 2×2 inverse), fixed over the warps.
     q11, q12, q22 = _inv2(*P)
     qv1 = q11 * vpx + q12 * vpy
