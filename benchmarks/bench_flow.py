@@ -23,6 +23,8 @@ import sys
 import tempfile
 import time
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 FLOWBENCH = ROOT.parent / "shared" / "tools" / "flowbench" / "flowbench.py"
 DATASETS = ["face_small", "face_large", "moto_small"]
@@ -34,6 +36,19 @@ DEFAULT_LABEL = "L5_w112"      # the CURVE entry equal to the defaults
 # The estimation loop's face-box case (levels=4): the defaults and the alternatives worth a tracker option.
 BOX_VARIANTS = [("defaults", {}), ("plain", dict(edge=None, drop_outside=False)),
                 ("plain_drop", dict(edge=None)), ("edgefine", dict(edge=(0.5, 0.5, None)))]
+
+# The tracker's call: a 640x360 frame (face_small rows 10:370, columns mirrored out to 640) and its
+# 220x340 face box (x0, y0, x1, y1); FaceTracker passes edge=None (TrackerOptions.flow_options).
+ROI_BOX = (210, 10, 430, 350)
+ROI_VARIANTS = [("tracker", dict(edge=None)), ("defaults", {})]
+
+
+def _roi_frame(x):
+    """A face_small frame (or its ground truth / mask) as the tracker's 640x360 frame."""
+    import cv2
+    x = np.ascontiguousarray(x[10:370])
+    return cv2.copyMakeBorder(x, 0, 0, 130, 640 - x.shape[1] - 130, cv2.BORDER_REFLECT101)
+
 
 # Speed/accuracy curve: (label, levels, options).  Each is a flowbench plugin defined below.
 CURVE = [
@@ -71,7 +86,7 @@ for _label, _levels, _opts in CURVE:       # importable as benchmarks.bench_flow
     globals()[_label] = _make_variant(_levels, _opts)
 
 
-def _time_paired(reference, ref_args, name, fn, args, times, ratios) -> None:
+def _time_paired(reference, ref_args, name, fn, args, times, ratios, ref_name="dis_medium") -> None:
     """Paired design: a DIS medium call right before every call of a variant, so each ratio
     compares two calls made within ~50 ms of each other on the shared machine."""
     t0 = time.perf_counter()
@@ -79,7 +94,7 @@ def _time_paired(reference, ref_args, name, fn, args, times, ratios) -> None:
     t1 = time.perf_counter()
     fn(*args)
     t2 = time.perf_counter()
-    times["dis_medium"].append(t1 - t0)
+    times[ref_name].append(t1 - t0)
     times[name].append(t2 - t1)
     ratios[name].append((t2 - t1) / (t1 - t0))
 
@@ -145,6 +160,31 @@ def _interleaved_worker(out_path, rounds):
     res["face_box_256"] = {m: {"ms": 1000.0 * float(np.median(times[m])), "ratio": float(np.median(ratios[m])),
                                "epe": float(sum(a for a, _ in epes[m]) / sum(n for _, n in epes[m]))}
                            for m, _, _ in box}
+    # The tracker's actual call: estimate_flow(synth, frame, 4, roi=box, edge=None) on a 640x360
+    # frame with a 220x340 face box; DIS medium runs on the bare box (what it would have to do).
+    x0, y0, x1, y1 = ROI_BOX
+    roi_m = [("dis_medium_box", "u8box", lambda a, b: dis.calc(a, b, None))]
+    roi_m += [(label, "f32", (lambda o: lambda a, b: estimate_flow(a, b, 4, roi=ROI_BOX, **o)[0][y0:y1, x0:x1])(opts))
+              for label, opts in ROI_VARIANTS]
+    times = {m: [] for m, _, _ in roi_m}
+    epes = {m: [] for m, _, _ in roi_m}
+    ratios = {m: [] for m, _, _ in roi_m}
+    ratios["dis_medium_box"] = [1.0]
+    for p in ds.pairs:
+        i0, i1 = _roi_frame(p.i0), _roi_frame(p.i1)
+        inp = {"u8box": (np.ascontiguousarray(i0[y0:y1, x0:x1]), np.ascontiguousarray(i1[y0:y1, x0:x1])),
+               "f32": (i0.astype(np.float32) / 255.0, i1.astype(np.float32) / 255.0)}
+        gt, mask = _roi_frame(p.gt)[y0:y1, x0:x1], _roi_frame(p.mask.astype(np.uint8))[y0:y1, x0:x1] > 0
+        for m, kind, fn in roi_m:
+            out = fn(*inp[kind])
+            e = np.sqrt(((np.asarray(out, np.float64) - gt) ** 2).sum(-1))[mask]
+            epes[m].append((e.sum(), e.size))
+        for r in range(4 * rounds):
+            for m, kind, fn in roi_m[1:]:
+                _time_paired(roi_m[0][2], inp["u8box"], m, fn, inp[kind], times, ratios, "dis_medium_box")
+    res["face_roi"] = {m: {"ms": 1000.0 * float(np.median(times[m])), "ratio": float(np.median(ratios[m])),
+                           "epe": float(sum(a for a, _ in epes[m]) / sum(n for _, n in epes[m]))}
+                       for m, _, _ in roi_m}
     with open(out_path, "w") as f:
         json.dump(res, f)
 
@@ -259,8 +299,22 @@ def box_table(inter):
         o = ", ".join(f"{k}={v}" for k, v in opts.items()) or "defaults"
         lines.append(f"| estimate_flow(levels=4) {label} | {o} | {r[label]['epe']:.3f} | {r[label]['ms']:.1f} | "
                      f"{r[label]['ratio']:.2f} |")
-    return "\n".join(lines) + ("\n\n256×256 centre crops of the face_small pairs (the face box of a 640×360 frame is "
-                               "~250 px); `FaceTracker` passes `TrackerOptions.flow_options` to `estimate_flow`.")
+    lines.append("")
+    lines.append("256×256 centre crops of the face_small pairs (the face box of a 640×360 frame is "
+                 "~250 px); `FaceTracker` passes `TrackerOptions.flow_options` to `estimate_flow`.")
+    r = inter["face_roi"]
+    x0, y0, x1, y1 = ROI_BOX
+    lines += ["", f"The tracker's own call, `estimate_flow(synth, frame, 4, roi=box, edge=None)`: 640×360 frames "
+              f"(face_small rows 10:370, columns mirrored out to 640) with a {x1 - x0}×{y1 - y0} box; DIS medium "
+              "computes the flow of the bare box (the same crop); EPE inside the box.", "",
+              "| method | options | EPE px (box) | ms | × DIS medium on the box |", "|---|---|---|---|---|",
+              f"| dis_medium on the {x1 - x0}×{y1 - y0} crop | preset MEDIUM | {r['dis_medium_box']['epe']:.3f} | "
+              f"{r['dis_medium_box']['ms']:.1f} | 1.00 |"]
+    for label, opts in ROI_VARIANTS:
+        o = ", ".join(f"{k}={v}" for k, v in opts.items()) or "defaults"
+        lines.append(f"| estimate_flow(levels=4, roi=box) {label} | {o} | {r[label]['epe']:.3f} | {r[label]['ms']:.1f} | "
+                     f"{r[label]['ratio']:.2f} |")
+    return "\n".join(lines)
 
 
 def main(argv=None):

@@ -108,9 +108,6 @@ __all__ = ["estimate_flow", "bayes_posterior", "kalman_scale_update", "derivativ
 
 #: Variance (px²) reported outside the ``roi`` box: "no information".
 ROI_VARIANCE = 1.0e4
-#: Margin around a ``roi`` box (in window σ, plus one coarsest-level pixel): the windows of its
-#: border pixels stay inside the processed region.
-_ROI_MARGIN = 3.0
 #: Smallest short side (px) of the coarsest pyramid level (DESIGN.md Flow API).
 MIN_LEVEL_SIDE = 16
 #: The misfit scale may also shrink the noise of windows fitting better than the median, by at most this factor.
@@ -353,7 +350,7 @@ def estimate_flow(prev, next, levels=5, *, roi=None, **options):
     # (Aligned to the requested number of levels: the box plus margin may allow more levels than
     # the bare box, and a multiple of a larger power of two is aligned for every coarser grid.)
     step = 1 << (min(levels, num_levels((h, w), levels)) - 1)
-    margin = step + int(np.ceil(_ROI_MARGIN * max(o["sigma"])))
+    margin = step + _window_radius(max(o["sigma"]), o["window"])
     cx0 = max(0, (x0 - margin) // step * step)
     cy0 = max(0, (y0 - margin) // step * step)
     cx1, cy1 = min(w, x1 + margin), min(h, y1 + margin)
@@ -432,6 +429,16 @@ def _window(sig, kind):
         y = cv2.boxFilter(x, -1, size, borderType=_BORDER)
         return cv2.boxFilter(y, -1, size, borderType=_BORDER) if passes == 2 else y
     return wsum, np.float32(n * n)
+
+
+def _window_radius(sig, kind):
+    """Half-width (px) of the window of :func:`_window`: a ``roi`` box is processed with this margin
+    (plus one coarsest-level pixel), so the windows of its border pixels stay inside the region."""
+    if kind == "gauss":
+        return int(np.ceil(2.5 * sig))
+    passes = 1 if kind == "box" else 2
+    n = max(3, int(round(np.sqrt(12.0 * sig * sig / passes + 1.0))) | 1)
+    return passes * (n // 2)
 
 
 _DT_COUNTS = {}
