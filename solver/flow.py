@@ -733,7 +733,7 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
     else:
         wsum_grid, _ = _window(sig / stride, o["window"])
         sizes = [(w, h)]
-        while len(sizes) < int(round(np.log2(stride))) + 1:
+        while len(sizes) < stride.bit_length():
             sizes.append(((sizes[-1][0] + 1) // 2, (sizes[-1][1] + 1) // 2))
 
         def down(x):   # products sampled on the solution grid (Burt–Adelson reduce, what E expands)
@@ -741,10 +741,10 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
                 x = cv2.pyrDown(x, dstsize=sz)
             return x
 
-        def up(x):     # E: solution grid -> the level's resolution
-            for sz in sizes[-2::-1]:
+        def up(x, dst=None):     # E: solution grid -> the level's resolution
+            for sz in sizes[-2:0:-1]:
                 x = cv2.pyrUp(x, dstsize=sz)
-            return x
+            return cv2.pyrUp(x, dst=dst, dstsize=sizes[0])
 
     dtf = None
     if guide is not None:
@@ -791,11 +791,11 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
 
     # Full-resolution scratch images of this level, reused by every warp (and every call: see
     # _workspace): fewer large allocations and a smaller working set.
-    W = _workspace(h, w, 8)
+    W = _workspace(h, w, 10)
     # (and the half-resolution one of a two-step reduce)
     half = None if (down is None or len(sizes) < 3) else _workspace(sizes[1][1], sizes[1][0], 1)[0]
     for it in range(nwarps):
-        fvx, fvy = (vx, vy) if up is None else (up(vx), up(vy))
+        fvx, fvy = (vx, vy) if up is None else (up(vx, W[8]), up(vy, W[9]))
         # Eq. 3.7 / 3.11: warp the next frame back by the current estimate (bicubic, §7.1).
         mx, my = cv2.add(gx, fvx, dst=W[0]), cv2.add(gy, fvy, dst=W[1])
         bw = cv2.remap(b, mx, my, cv2.INTER_CUBIC, dst=W[2], borderMode=cv2.BORDER_REPLICATE)
@@ -851,14 +851,18 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
                 prods.append(x)
         sums = wsum_many(prods)
         j11, j12, j22, m1, m2 = sums[:5]
+        jv1 = j11 * vx
+        jv1 += j12 * vy
+        jv2 = j12 * vx
+        jv2 += j22 * vy
         if len(sums) > 5:
             # Σ w f_s·(-ft) = m - β Σ w J_i v_i ≈ m - β J v (the flow is smooth over a window)
             stt = sums[5]
-            sfx = m1 - beta * (j11 * vx + j12 * vy)
-            sfy = m2 - beta * (j12 * vx + j22 * vy)
+            sfx = m1 - beta * jv1
+            sfy = m2 - beta * jv2
         if beta != 1.0:
-            m1 += (1.0 - beta) * (j11 * vx + j12 * vy)
-            m2 += (1.0 - beta) * (j12 * vx + j22 * vy)
+            m1 += (1.0 - beta) * jv1
+            m2 += (1.0 - beta) * jv2
         v0x, v0y = vx, vy
         vx, vy, cov = solve(j11, j12, j22, m1, m2)
     sc = None
@@ -873,7 +877,7 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
         y0, y1, x0, x1 = gh // 4, max(gh // 4 + 2, (3 * gh) // 4), gw // 4, max(gw // 4 + 2, (3 * gw) // 4)
         ddx, ddy = vx[y0:y1, x0:x1] - v0x[y0:y1, x0:x1], vy[y0:y1, x0:x1] - v0y[y0:y1, x0:x1]
         if up is not None:          # E is linear: E v_new - E v_old = E(v_new - v_old)
-            for _ in range(int(round(np.log2(stride)))):
+            for _ in range(stride.bit_length() - 1):
                 y0, x0 = 2 * y0, 2 * x0
                 size = (2 * ddx.shape[1], 2 * ddx.shape[0])
                 ddx, ddy = cv2.pyrUp(ddx, dstsize=size), cv2.pyrUp(ddy, dstsize=size)
