@@ -529,6 +529,8 @@ class TrackerOptions:
     search_threshold: float = 0.6       # NCC score that counts as "found"
     ncc_range: tuple = (0.4, 0.8)       # synthesised-vs-frame correlation mapped to [0, 1] confidence
     warp_iterations: int = 3            # fixed-point iterations inverting the synthesis warp
+    sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
+    warp_step: int = 2                  # grid spacing (px) of the synthesis warp's fixed point
     model_sigma_px: float = 0.25        # floor of the vertex measurement s.d. (model error), px
     huber_px: float = 1.0               # Huber knee of the robust correction, px
     robust_passes: int = 2              # IRLS passes of the robust correction (0 = plain Kalman)
@@ -604,6 +606,7 @@ class FaceTracker:
         self.template_center = np.array([(x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0])
         # Dense displacement canvas over the padded placement box (the synthesis warp's field).
         self.canvas_box = m.padded_box(0.35)
+        self.meas_map = m.subsampled(max(1, int(opts.sample_step)), origin=self.canvas_box[:2])
         self._canvas_setup()
         self._flow = _flow_function()
         self.reset()
@@ -643,7 +646,7 @@ class FaceTracker:
         self._cpx, self._cpy = m.pixels[:, 0] - x0, m.pixels[:, 1] - y0
         W = np.zeros((ch, cw), np.float32)
         W[self._cpy, self._cpx] = 1.0
-        self._cmask = W > 0
+        self._coutside = (W <= 0).astype(np.float32)[..., None]
         # The extension beyond the face edge is a wide, smooth normalised blur (σ ≥ 3 % of the
         # canvas): computed on a grid 4× coarser (16× fewer pixels, 4× narrower kernel) and
         # interpolated back — the blur's own width dwarfs the coarse grid's spacing.
@@ -655,7 +658,7 @@ class FaceTracker:
         Wb = cv2.GaussianBlur(Ws, (0, 0), self._cs)
         self._cWb = Wb
         self._cfade = np.minimum(1.0, Wb * 4) / np.maximum(Wb, 1e-6)
-        self._cB = m.B.tocsr().astype(np.float64)
+        self._cB = m.B.tocsr().astype(np.float32)
 
     def _dense_field(self, disp_px: np.ndarray) -> np.ndarray:
         """Displacement image over the canvas box, smoothly extended beyond the face edge."""
@@ -663,18 +666,25 @@ class FaceTracker:
         x0, y0, x1, y1 = self.canvas_box
         cw, ch = x1 - x0, y1 - y0
         D = np.zeros((ch, cw, 2), np.float32)
-        D[self._cpy, self._cpx] = self._cB @ disp_px
+        D[self._cpy, self._cpx] = self._cB @ disp_px.astype(np.float32)
         # Outside the mask, a normalised blur carries the edge values outward (no tear at the rim).
         f = self._cf
         Ds = cv2.resize(D, self._csmall, interpolation=cv2.INTER_AREA) if f > 1 else D
         ext = cv2.GaussianBlur(Ds, (0, 0), self._cs) * self._cfade[..., None]
         if f > 1:
             ext = cv2.resize(ext, (cw, ch), interpolation=cv2.INTER_LINEAR)
-        ext[self._cmask] = D[self._cmask]
+        ext *= self._coutside         # D is 0 outside the face: ext·(1 − mask) + D
+        ext += D
         return ext
 
     def synthesize(self, disp_px: np.ndarray, pose) -> np.ndarray:
-        """The placement frame warped by the non-rigid ``disp_px`` then the rigid ``pose``."""
+        """The placement frame warped by the non-rigid ``disp_px`` then the rigid ``pose``.
+
+        Output pixel ``q`` shows the placement pixel ``p`` with ``pose(p + d(p)) = q``: the
+        similarity is inverted exactly, ``p + d(p) = pose⁻¹(q)`` by fixed-point iteration (on a
+        grid of ``warp_step`` px, the smooth displacement interpolated between its nodes), then
+        the placement frame is resampled bicubically (§7.1).
+        """
         import cv2
         x0, y0, x1, y1 = self.canvas_box
         D = self._dense_field(disp_px)
@@ -684,19 +694,33 @@ class FaceTracker:
         c = np.asarray(pose.center, dtype=np.float64)
         Ai = np.linalg.inv(pose.matrix)
         b = c - Ai @ (c + np.array([pose.tx, pose.ty]))
-        xs = np.arange(bx0, bx1, dtype=np.float64)[None, :]
-        ys = np.arange(by0, by1, dtype=np.float64)[:, None]
-        qx = (Ai[0, 0] * xs + Ai[0, 1] * ys + b[0]).astype(np.float32)
-        qy = (Ai[1, 0] * xs + Ai[1, 1] * ys + b[1]).astype(np.float32)
+
+        def placement_coords(xs, ys):
+            return ((Ai[0, 0] * xs + Ai[0, 1] * ys + b[0]).astype(np.float32),
+                    (Ai[1, 0] * xs + Ai[1, 1] * ys + b[1]).astype(np.float32))
+
+        gs = max(1, int(self.o.warp_step))
+        w, h = bx1 - bx0, by1 - by0
+        extra = 1 if gs > 1 else 0             # one node beyond the box for the interpolation
+        qx, qy = placement_coords(bx0 + gs * np.arange(-(-w // gs) + extra, dtype=np.float64)[None, :],
+                                  by0 + gs * np.arange(-(-h // gs) + extra, dtype=np.float64)[:, None])
         px, py = qx, qy
+        d = np.zeros(qx.shape + (2,), np.float32)
         for _ in range(self.o.warp_iterations):                 # solve p + D(p) = q
             d = cv2.remap(D, px - np.float32(x0), py - np.float32(y0), cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             px, py = qx - d[..., 0], qy - d[..., 1]
+        if gs > 1:     # node i sits on pixel gs·i: dst(u, v) = src(u / gs, v / gs)
+            d = cv2.warpAffine(d, np.array([[1.0 / gs, 0, 0], [0, 1.0 / gs, 0]]), (w, h),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REPLICATE)
+            qx, qy = placement_coords(np.arange(bx0, bx1, dtype=np.float64)[None, :],
+                                      np.arange(by0, by1, dtype=np.float64)[:, None])
+            px, py = qx - d[..., 0], qy - d[..., 1]
         out = self.ref.copy() if self._last_gray is None else self._last_gray.copy()
-        out[by0:by1, bx0:bx1] = cv2.remap(self.ref, px, py, cv2.INTER_CUBIC,
-                                          borderMode=cv2.BORDER_REFLECT101)
-        return np.clip(out, 0.0, 1.0, out=out)      # bicubic overshoot stays a valid image
+        box = cv2.remap(self.ref, px, py, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT101)
+        out[by0:by1, bx0:bx1] = np.clip(box, 0.0, 1.0, out=box)   # bicubic overshoot stays valid
+        return out
 
     # -- search -------------------------------------------------------------------------------------
     def search(self, gray: np.ndarray):
@@ -753,10 +777,11 @@ class FaceTracker:
         lo_, hi_ = self.o.ncc_range
         photometric = float(np.clip((ncc - lo_) / (hi_ - lo_), 0.0, 1.0))
         # Pull the flow back onto the face pixels through the base transform.
-        pts = base_pose.apply(m.pixels + m.B @ base_disp).astype(np.float32)
+        ms = self.meas_map
+        pts = base_pose.apply(ms.pixels + ms.B @ base_disp).astype(np.float32)
         fl = _sample_at(flow, pts, 0)
         cv_ = _sample_at(cov, pts, (1e4, 0, 1e4, 0))
-        mm = map_motion(m, fl.astype(np.float64), cv_.astype(np.float64))
+        mm = map_motion(ms, fl.astype(np.float64), cv_.astype(np.float64))
         # Current positions (frame px) of the vertices under the base transform plus residual flow.
         cur = base_pose.apply(m.vertex_px + base_disp) + mm.vertex_flow
         Winfo = mm.vertex_info
@@ -899,3 +924,56 @@ class FaceTracker:
                            displacements=disp, landmarks_px=self.pose.apply(lm),
                            pose=self.pose.as_tuple(), innovation=innovation,
                            confidence=confidence, success=bool(success))
+
+
+# ------------------------------------------------------------------------------------------------
+# Working resolution: large faces are analysed on a downscaled copy of the frames
+# ------------------------------------------------------------------------------------------------
+class WorkingScale:
+    """The frames as the tracker sees them: scaled by ``s ≤ 1`` so the face's larger side is at
+    most ``max_face_px`` (``None``: never scaled).
+
+    The mesh has 1228 vertices (about 6 px apart on a 200 px face): a larger image of the face
+    holds finer texture than any vertex can use, while every per-pixel stage (synthesis, flow,
+    𝓜) grows with its area.  ``cv2.resize`` with ``fx = fy = s`` maps frame pixel ``p`` to
+    ``s·p + o`` with ``o = (s − 1)/2`` (pixel centres), an isotropic similarity: the placement,
+    poses and landmarks convert exactly, and :meth:`result` reports in the video's pixels.
+    """
+
+    def __init__(self, placement, max_face_px: float | None):
+        P = np.asarray(placement.project(placement.vertices))
+        size = float((P.max(0) - P.min(0)).max())
+        s = 1.0 if not max_face_px or size <= float(max_face_px) else float(max_face_px) / size
+        self.s, self.o = s, 0.5 * (s - 1.0)
+        self.original = placement
+        if s == 1.0:
+            self.placement = placement
+        else:
+            from dataclasses import replace
+            w, h = placement.image_size
+            self.placement = replace(
+                placement, image_size=(int(round(w * s)), int(round(h * s))), scale=placement.scale * s,
+                translation=s * np.asarray(placement.translation, dtype=np.float64) + self.o,
+                landmarks_px={k: tuple(s * np.asarray(v, dtype=np.float64) + self.o)
+                              for k, v in placement.landmarks_px.items()})
+
+    def frame(self, gray: np.ndarray) -> np.ndarray:
+        """A video frame at the working resolution (area-averaged)."""
+        if self.s == 1.0:
+            return gray
+        import cv2
+        out = cv2.resize(np.asarray(gray), None, fx=self.s, fy=self.s, interpolation=cv2.INTER_AREA)
+        w, h = self.placement.image_size
+        if out.shape[:2] != (h, w):
+            raise EstimationError(f"frame is {gray.shape[1]}x{gray.shape[0]} but the placement frame was "
+                                  f"{self.original.image_size[0]}x{self.original.image_size[1]}")
+        return out
+
+    def result(self, r: FrameResult) -> FrameResult:
+        """``r`` in the video's pixels (landmarks, pose translation, innovation)."""
+        if self.s == 1.0:
+            return r
+        from dataclasses import replace
+        tx, ty, scale, roll = r.pose
+        return replace(r, landmarks_px=(np.asarray(r.landmarks_px) - self.o) / self.s,
+                       pose=(tx / self.s, ty / self.s, scale, roll), innovation=r.innovation / self.s)

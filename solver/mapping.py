@@ -45,6 +45,7 @@ class ImageMapping:
     coarse_weights : (n, 80) — smooth spread of region motions onto the vertices (rows sum to 1).
     vertex_px : (n, 2) — projected vertex positions (px) in the placement frame.
     support : (n,) — Σ barycentric weight of each vertex (pixel-equivalents that see it).
+    pixel_triangle : (p,) — the triangle each pixel lies in (``triangles`` holds their vertices).
     box : (x0, y0, x1, y1) — the face's bounding box in the placement frame (not padded).
     """
 
@@ -60,6 +61,8 @@ class ImageMapping:
     correlation_area: float = 16.0
     prior_pixels: float = 0.5
     sweeps: int = 3
+    pixel_triangle: np.ndarray | None = None   # (p,) triangle index of each face pixel
+    triangles: np.ndarray | None = None        # (t, 3) vertex indices (the model's)
 
     @property
     def n_vertices(self) -> int:
@@ -88,6 +91,34 @@ class ImageMapping:
     def interpolate(self, vertex_values: np.ndarray) -> np.ndarray:
         """(n, c) vertex values → (p, c) at the face pixels (the same barycentric 𝓕)."""
         return self.B @ vertex_values
+
+    def subsampled(self, step: int, origin: tuple[int, int] = (0, 0)) -> "ImageMapping":
+        """𝓜 on every ``step``-th face pixel in x and y (the grid through ``origin``).
+
+        Flow vectors closer than the correlation length carry the same information (the flow's
+        window is far wider than a pixel), so a sparser grid measures the same motion at a
+        ``step²`` fraction of the cost.  Each sample stands for ``step²`` pixels: the correlation
+        area and the coarse prior's pixel worth are divided by ``step²``, so the vertex information
+        Λm⁻¹ keeps its meaning (per unit image area, not per sample).  ``support`` stays the
+        full-resolution pixel-equivalents (which vertices the camera sees does not depend on
+        how densely 𝓜 samples them).
+        """
+        step = int(step)
+        if step <= 1:
+            return self
+        ox, oy = int(origin[0]), int(origin[1])
+        sel = np.flatnonzero(((self.pixels[:, 0] - ox) % step == 0) & ((self.pixels[:, 1] - oy) % step == 0))
+        B = self.B[sel]
+        R = self.R[:, sel].tocsr()
+        region_pixels = np.asarray(R.sum(1)).ravel()
+        s2 = float(step * step)
+        return ImageMapping(pixels=self.pixels[sel], B=B, R=R, coarse_weights=self.coarse_weights,
+                            vertex_px=self.vertex_px, support=self.support,
+                            region_pixels=region_pixels, box=self.box, image_size=self.image_size,
+                            correlation_area=self.correlation_area / s2,
+                            prior_pixels=self.prior_pixels / s2, sweeps=self.sweeps,
+                            pixel_triangle=None if self.pixel_triangle is None else self.pixel_triangle[sel],
+                            triangles=self.triangles)
 
 
 def rasterize(vertex_px: np.ndarray, triangles: np.ndarray, depth: np.ndarray, image_size,
@@ -186,7 +217,8 @@ def build_mapping(model, placement, *, correlation_area: float = 16.0,
            int(pixels[:, 1].max()) + 1)
     return ImageMapping(pixels=pixels, B=B, R=R, coarse_weights=cw, vertex_px=vpx, support=support,
                         region_pixels=region_pixels, box=box, image_size=(w, h),
-                        correlation_area=float(correlation_area), prior_pixels=float(prior_pixels))
+                        correlation_area=float(correlation_area), prior_pixels=float(prior_pixels),
+                        pixel_triangle=tri_of, triangles=tri)
 
 
 def information(cov: np.ndarray) -> np.ndarray:

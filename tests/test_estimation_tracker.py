@@ -137,3 +137,43 @@ def test_given_frame_to_frame_flow_is_integrated(scene):
     assert np.abs(r.actuations).max() < 0.05
     with pytest.raises(EstimationError):
         tr.step(ref, still[:, :-1], cov)
+
+
+def test_coarse_warp_grid_synthesises_the_same_frame(scene):
+    model, physics, placement, ref = scene
+    fine = FaceTracker(model, physics, placement, ref, 30.0, warp_step=1)
+    coarse = FaceTracker(model, physics, placement, ref, 30.0, warp_step=2)
+    a = np.zeros(36)
+    a[[0, 1, 20, 21]] = 0.8
+    disp = (fine.U_xy @ a).reshape(-1, 2) @ fine.L.T
+    pose = Pose(1.3, -0.7, 1.02, 2.0, center=fine.pose0.center)
+    d = np.abs(fine.synthesize(disp, pose) - coarse.synthesize(disp, pose))
+    assert d.mean() < 2e-3 and np.percentile(d, 99) < 0.03      # grey levels in [0, 1]
+    assert np.array_equal(fine.synthesize(0 * disp, fine.pose0), coarse.synthesize(0 * disp, coarse.pose0))
+
+
+def test_working_scale_reports_in_video_pixels(scene):
+    import cv2
+    from solver.estimation import WorkingScale
+    model, physics, _, ref = scene
+    big = cv2.resize(ref, None, fx=2.0, fy=2.0, interpolation=cv2.INTER_CUBIC)   # p → 2p + 0.5
+    lm2 = {k: (2 * x + 0.5, 2 * y + 0.5) for k, (x, y) in LANDMARKS.items()}
+    placement = fit_face(model, lm2, (big.shape[1], big.shape[0]))
+    ws = WorkingScale(placement, 200)
+    assert 0.4 < ws.s < 0.7
+    assert WorkingScale(placement, None).s == 1.0 and WorkingScale(placement, 10_000).s == 1.0
+    tr = FaceTracker(model, physics, ws.placement, ws.frame(big), 30.0)
+    r0 = ws.result(tr.neutral_result())
+    lm0 = placement.project(placement.vertices[[model.landmarks[n] for n in LANDMARK_NAMES]])
+    assert np.allclose(r0.landmarks_px, lm0, atol=1e-6)
+    # A head similarity in the video's pixels is reported in the video's pixels.
+    c = (np.asarray(tr.pose0.center) - ws.o) / ws.s
+    rng = np.random.default_rng(3)
+    for truth in [(2.0, -1.0, 1.01, 1.0), (4.0, -3.0, 1.02, 2.0), (4.0, -3.0, 1.02, 2.0), (4.0, -3.0, 1.02, 2.0)]:
+        r = ws.result(tr.step(ws.frame(_noisy(_rigid(big, Pose(*truth, center=tuple(c))), rng))))
+    tx, ty, s, roll = r.pose
+    assert abs(tx - 4.0) < 0.6 and abs(ty + 3.0) < 0.6 and abs(s / 1.02 - 1) < 0.004 and abs(roll - 2.0) < 0.3
+    moved = Pose(*r.pose, center=tuple(c)).apply(lm0)
+    assert np.sqrt(((r.landmarks_px - moved) ** 2).sum(1).mean()) < 1.0
+    with pytest.raises(EstimationError):
+        ws.frame(big[:-4])

@@ -93,3 +93,26 @@ def test_flow_outside_the_face_is_ignored_and_bad_shapes_raise(face):
         map_motion(m, np.zeros((3, 2)), np.ones((3, 3)))
     x0, y0, x1, y1 = m.padded_box(0.1)
     assert x0 <= m.box[0] and y0 <= m.box[1] and x1 >= m.box[2] and y1 >= m.box[3]
+
+
+def test_subsampled_mapping_keeps_the_information_per_area(face):
+    _, m = face
+    m2 = m.subsampled(2, origin=(1, 0))
+    assert len(m2.pixels) < 0.3 * len(m.pixels)
+    assert np.all((m2.pixels[:, 0] - 1) % 2 == 0) and np.all(m2.pixels[:, 1] % 2 == 0)
+    p, p2 = len(m.pixels), len(m2.pixels)
+    cov = np.tile([0.05, 0.01, 0.08], (p, 1))
+    full = map_motion(m, np.tile([0.7, -0.3], (p, 1)), cov)
+    half = map_motion(m2, np.tile([0.7, -0.3], (p2, 1)), cov[:p2])
+    seen = m.support > 4.0
+    assert np.allclose(half.vertex_flow[seen], [0.7, -0.3], atol=1e-9)
+    # Each sample stands for 4 pixels: Λm⁻¹ per vertex is the full-resolution one, not a quarter.
+    ratio = half.vertex_info[seen, 0] / full.vertex_info[seen, 0]
+    assert 0.8 < np.median(ratio) < 1.25
+    # A linear field is still reproduced at the vertices.
+    A = np.array([[0.02, -0.01], [0.015, 0.03]])
+    flow_at = lambda xy: (xy - 250.0) @ A.T + [0.3, -0.2]
+    out = map_motion(m2, flow_at(m2.pixels.astype(float)), cov[:p2])
+    err = out.vertex_flow[m.support > 8.0] - flow_at(m.vertex_px[m.support > 8.0])
+    assert np.sqrt((err ** 2).mean()) < 0.05
+    assert m.subsampled(1) is m
