@@ -685,19 +685,20 @@ def _channels(y):
 _WORK = threading.local()
 
 
-def _workspace(h, w, n):
-    """``n`` float32 h×w scratch images, kept per thread and shape for the next call.
+def _workspace(h, w, n, c=1):
+    """``n`` float32 h×w (×c channels) scratch images, kept per thread and shape for the next call.
 
-    The level loop reuses them for its full-resolution intermediates (never for results it returns).
+    The level loop reuses them for its intermediates (never for results it returns).
     """
     cache = getattr(_WORK, "images", None)
     if cache is None:
         cache = _WORK.images = {}
-    bufs = cache.get((h, w))
+    bufs = cache.get((h, w, c))
     if bufs is None or len(bufs) < n:
-        if len(cache) > 12:          # e.g. a tracker's roi changing size: do not hoard memory
+        if len(cache) > 24:          # e.g. a tracker's roi changing size: do not hoard memory
             cache.clear()
-        bufs = cache[(h, w)] = [np.empty((h, w), np.float32) for _ in range(n)]
+        shape = (h, w) if c == 1 else (h, w, c)
+        bufs = cache[(h, w, c)] = [np.empty(shape, np.float32) for _ in range(n)]
     return bufs
 
 
@@ -761,10 +762,14 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
         # one multi-channel window pass instead of one per product (xs already on the grid)
         if dtf is not None:      # the domain transform takes at most 4 channels per call
             out = []
+            gh, gw = xs[0].shape
             for i in range(0, len(xs), 4):
                 chunk = xs[i:i + 4]
-                y = dtf.filter(chunk[0] if len(chunk) == 1 else cv2.merge(chunk))
-                out += [y] if len(chunk) == 1 else list(_channels(y))
+                if len(chunk) == 1:
+                    out.append(dtf.filter(chunk[0]))
+                else:      # (into a scratch image: the channels are copied out below)
+                    y = dtf.filter(cv2.merge(chunk), _workspace(gh, gw, 1, len(chunk))[0])
+                    out += list(_channels(y))
             return out
         return list(_channels((wsum if down is None else wsum_grid)(cv2.merge(xs))))
     # Prior information Λ'^-1 and Λ'^-1·E v̂ (closed-form 2×2 inverse), fixed over the warps.
