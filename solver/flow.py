@@ -541,7 +541,8 @@ def _flow_full(a, b, levels, o, stats=None):
         for lv in (pa, pb):
             for l in range(nl - 1):
                 hh, ww = lv[l].shape
-                e = cv2.pyrUp(lv[l + 1], dstsize=(ww, hh))
+                e = cv2.pyrUp(lv[l + 1], dst=_workspace(hh, ww, 1, tag="band-a" if lv is pa else "band-b")[0],
+                              dstsize=(ww, hh))
                 lv[l] = cv2.subtract(lv[l], e, dst=e)
     vx = vy = c11 = c12 = c22 = None
     warps, sigmas = o["warps"], o["sigma"]
@@ -683,22 +684,24 @@ def _channels(y):
 
 
 _WORK = threading.local()
+#: At most this much scratch memory is kept between calls (per thread).
+_WORK_BYTES = 128 << 20
 
 
-def _workspace(h, w, n, c=1):
-    """``n`` float32 h×w (×c channels) scratch images, kept per thread and shape for the next call.
-
-    The level loop reuses them for its intermediates (never for results it returns).
-    """
+def _workspace(h, w, n, c=1, tag=""):
+    """``n`` float32 h×w (×c channels) scratch images, kept per thread, shape and ``tag`` (the user)
+    for the next call: intermediates only, never a returned result.  Reusing warm memory instead of
+    allocating fresh images is a tenth of the run time (fresh pages are zeroed on first touch)."""
     cache = getattr(_WORK, "images", None)
     if cache is None:
         cache = _WORK.images = {}
-    bufs = cache.get((h, w, c))
+    key = (h, w, c, tag)
+    bufs = cache.get(key)
     if bufs is None or len(bufs) < n:
-        if len(cache) > 24:          # e.g. a tracker's roi changing size: do not hoard memory
-            cache.clear()
+        if len(cache) > 32 or sum(len(v) * v[0].nbytes for v in cache.values()) > _WORK_BYTES:
+            cache.clear()            # e.g. a tracker's roi changing size: do not hoard memory
         shape = (h, w) if c == 1 else (h, w, c)
-        bufs = cache[(h, w, c)] = [np.empty(shape, np.float32) for _ in range(n)]
+        bufs = cache[key] = [np.empty(shape, np.float32) for _ in range(n)]
     return bufs
 
 
@@ -882,10 +885,11 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
         y0, y1, x0, x1 = gh // 4, max(gh // 4 + 2, (3 * gh) // 4), gw // 4, max(gw // 4 + 2, (3 * gw) // 4)
         ddx, ddy = vx[y0:y1, x0:x1] - v0x[y0:y1, x0:x1], vy[y0:y1, x0:x1] - v0y[y0:y1, x0:x1]
         if up is not None:          # E is linear: E v_new - E v_old = E(v_new - v_old)
-            for _ in range(stride.bit_length() - 1):
+            for k in range(stride.bit_length() - 1, 0, -1):
                 y0, x0 = 2 * y0, 2 * x0
                 size = (2 * ddx.shape[1], 2 * ddx.shape[0])
-                ddx, ddy = cv2.pyrUp(ddx, dstsize=size), cv2.pyrUp(ddy, dstsize=size)
+                dst = _workspace(size[1], size[0], 2, tag="corr") if k == 1 else (None, None)
+                ddx, ddy = cv2.pyrUp(ddx, dst=dst[0], dstsize=size), cv2.pyrUp(ddy, dst=dst[1], dstsize=size)
             ch, cw = min(h - y0, ddx.shape[0]), min(w - x0, ddx.shape[1])
             ddx, ddy = ddx[:ch, :cw], ddy[:ch, :cw]
             cy, cx = slice(y0, y0 + ch), slice(x0, x0 + cw)
