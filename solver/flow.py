@@ -93,8 +93,27 @@ solve on a grid ``stride`` levels coarser (every 4th pixel by default, at most t
 a σ = 7 px window makes the posterior field smooth on that scale (its spectrum is ~e⁻¹⁵ at the
 grid's Nyquist frequency), so sampling it there loses almost nothing and the window sums and solves
 cost a sixteenth.  (On the motorcycle pair, whose disparity has sharp edges, it costs 0.15 px EPE.)
-The edge-aware window and the out-of-frame test cost 4–9 % of the run time against plain tent
-windows (one domain transform per level, up to four products a pass; uint8 range masks).
+Per warp the level does the fewest full-resolution passes the method needs (profiled with
+cProfile/line timing at one thread; the bicubic warp is a quarter of them and is left as §7.1 asks):
+
+* the filters are linear, so ``2 f_s = D(a + b_w)`` and ``-2 f_t = 2P(a - b_w)``: three filterings
+  of two sums instead of six of the two images (and the photometric gain/offset rides in the sums);
+* Eq. 3.5's weight in two passes (``(nwin/λv)/(‖2f_s‖² + 4λft/λv)``), products by
+  ``cv2.multiply``/``accumulateProduct``, each product reduced to the solution grid as soon as it
+  is formed (one scratch image for all of them);
+* the out-of-frame test (Eq. 3.9) only on the border strips the motion can leave by (bounded by
+  the range of v on the grid: E is a convex interpolation);
+* full-resolution intermediates in per-thread scratch images reused by every warp and call
+  (fresh pages are zeroed on first touch; this matters most in a process whose allocator returns
+  large blocks to the system, e.g. Blender's); quantiles and medians by one partial sort.
+
+Those keep the results of the straightforward implementation (same EPE and calibration to 4
+digits on flowbench) at ~0.8× its time.  Measured and rejected: fixed-point maps
+(``cv2.convertMaps``: remap's float path converts to the same 1/32 px fixed point internally, no
+gain), relative remap maps (4× slower), horizontal banding for cache locality (no gain), a
+frozen-gradient second warp (face_large EPE 0.145 → 0.22), a smaller correlation region (EPE
+creeps towards the face_large goal, no measurable gain).
+With a ``roi`` only the box plus the window's half-width (plus one coarsest pixel) is processed.
 """
 from __future__ import annotations
 

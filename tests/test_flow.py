@@ -422,3 +422,36 @@ def test_edge_option_validated():
             estimate_flow(a, a, edge=bad)
     flow, cov = estimate_flow(a, a, edge=(0.5, None))     # plain window on the coarser levels
     _assert_valid(flow, cov, a.shape)
+
+
+def test_out_of_frame_strips_equal_per_pixel_test():
+    """The border-strip test of _outside finds exactly the pixels a per-pixel test finds (the maps
+    are grid + E v with |E v| bounded by v's range), for smooth and rough fields of either sign."""
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        h, w = (int(x) for x in rng.integers(4, 70, 2))
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        s = rng.uniform(0.0, 8.0)
+        vx = (rng.standard_normal((h, w)) * s + rng.uniform(-4, 4)).astype(np.float32)
+        vy = (rng.standard_normal((h, w)) * s + rng.uniform(-4, 4)).astype(np.float32)
+        mx, my = cv2.add(gx, vx), cv2.add(gy, vy)
+        expected = ~((mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1))
+        found = np.zeros((h, w), bool)
+        for sl, out in F._outside(mx, my, vx, vy):
+            found[sl] |= out
+        assert (found == expected).all()
+
+
+def test_results_do_not_share_scratch_memory():
+    """The level loop reuses per-thread scratch images between calls; a result must never be one
+    of them: a second call (same shapes, other frames) leaves the first call's outputs untouched,
+    and repeating a call gives identical outputs."""
+    a, b, _ = make_pair("warp", noise=1.5)
+    c, d, _ = make_pair("translation", noise=1.5, seed=11)
+    for kw in ({}, dict(edge=None), dict(roi=(40, 30, 250, 290))):
+        f1, c1 = estimate_flow(a, b, **kw)
+        keep = f1.copy(), c1.copy()
+        estimate_flow(c, d, **kw)
+        assert np.array_equal(f1, keep[0]) and np.array_equal(c1, keep[1])
+        f2, c2 = estimate_flow(a, b, **kw)
+        assert np.array_equal(f1, f2) and np.array_equal(c1, c2)
