@@ -39,7 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("convert", help="analyse videos and write .blend/CSV/JSON/result files",
                        description="Analyse each VIDEO: place the face (landmarks or automatic), "
-                       "track it, recover the 36 muscle actuations, write the outputs.")
+                       "track it, recover the 36 muscle actuations, write the outputs.",
+                       epilog="Environment: FACSPLUS_QUALITY=accurate (default: two analysis passes "
+                       "a frame) or fast (one pass, faces analysed at up to 160 px); "
+                       "FACSPLUS_THREADS (OpenCV threads); FACSPLUS_CACHE_DIR (model cache).")
     c.add_argument("videos", nargs="+", metavar="VIDEO")
     c.add_argument("--landmarks", metavar="FILE", help="landmark JSON (default with several "
                    "videos: <stem>.landmarks.json beside each; else automatic placement)")
@@ -188,6 +191,12 @@ def _convert(args) -> int:
     except ImportError:  # pragma: no cover - placement always ships
         NoFaceError = RuntimeError
 
+    from .solver.pipeline import QualityError, quality_preset
+
+    try:
+        quality_preset()            # a bad $FACSPLUS_QUALITY is a usage error, before any work
+    except QualityError as exc:
+        raise UsageError(str(exc)) from None
     videos = [Path(v) for v in args.videos]
     several = len(videos) > 1
     if not (args.out or args.csv or args.json or args.result or args.out_dir):

@@ -66,11 +66,11 @@ print(time.perf_counter() - t0)
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def run_convert(video: Path, landmarks: Path, out_dir: Path, threads: int) -> dict:
+def run_convert(video: Path, landmarks: Path, out_dir: Path, threads: int, quality: str) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads),
                MKL_NUM_THREADS=str(threads), FACSPLUS_THREADS=str(threads),
-               FACSPLUS_CACHE_DIR=str(out_dir / "cache"))
-    stem = out_dir / f"t{threads}"
+               FACSPLUS_CACHE_DIR=str(out_dir / "cache"), FACSPLUS_QUALITY=quality)
+    stem = out_dir / f"{quality}_t{threads}"
     cmd = [sys.executable, str(ROOT / "scripts" / "run_cli.py"), "convert", str(video),
            "--landmarks", str(landmarks), "--out", f"{stem}.blend", "--csv", f"{stem}.csv",
            "--json", f"{stem}.json", "--quiet"]
@@ -83,13 +83,19 @@ def run_convert(video: Path, landmarks: Path, out_dir: Path, threads: int) -> di
         raise SystemExit(f"convert failed ({proc.returncode}): {proc.stderr.strip()}")
     peak_kb = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before)
     meta = json.loads(Path(f"{stem}.json").read_text())
+    # The real clip's smile (frames 22-67 against the neutral 0-14, issue 6's check) in this run.
+    from solver.outputs import read_csv
+    cols = read_csv(Path(f"{stem}.csv"))
+    zyg = (cols["act_zygomatic_major_l"] + cols["act_zygomatic_major_r"]) / 2
     return {"wall": wall, "peak_mb": peak_kb / 1024, "timings": meta["timings_s"],
-            "frames": meta["range"][1] - meta["range"][0] + 1}
+            "frames": meta["range"][1] - meta["range"][0] + 1,
+            "smile_ratio": float(zyg[22:68].mean() / max(zyg[0:15].mean(), 1e-9))}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=480)
+    ap.add_argument("--no-write", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="facsplus_bench_") as tmp:
         tmp = Path(tmp)
@@ -98,29 +104,38 @@ def main(argv=None) -> int:
         landmarks = SHARED / "single_face.landmarks.json"
         rows = []
         for threads in (1, 2):
-            r = run_convert(video, landmarks, tmp, threads)
             dis = dis_medium_seconds(video, threads)
-            rows.append((threads, r, dis))
+            for quality in ("accurate", "fast"):
+                r = run_convert(video, landmarks, tmp, threads, quality)
+                rows.append((quality, threads, r, dis))
+                print(f"{quality} {threads} threads: {r['frames'] / r['wall']:.1f} frames/s", flush=True)
     lines = [f"### End to end: `./facsplus convert` on a 640×360 clip of {n} frames "
              "(the real clip played forwards and backwards)", "", machine_line(), "",
-             "| threads | frames/s (wall, whole command) | peak RSS MB | decode s | flow s | estimation s "
+             "| quality | threads | frames/s (wall, whole command) | peak RSS MB | decode s | flow s | estimation s "
              "| keyframes s | save s | total in-process s | tracking ms/frame (synthesis + flow / rest) "
-             "| DIS medium alone s (same frames) | convert / DIS |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for threads, r, dis in rows:
+             "| DIS medium alone s (same frames) | convert / DIS | smile: zygomatic 22–67 / 0–14 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for quality, threads, r, dis in rows:
         t = r["timings"]
-        lines.append(f"| {threads} | {r['frames'] / r['wall']:.1f} | {r['peak_mb']:.0f} | {t['decode']:.2f} "
+        lines.append(f"| {quality} | {threads} | {r['frames'] / r['wall']:.1f} | {r['peak_mb']:.0f} | {t['decode']:.2f} "
                      f"| {t['flow']:.2f} | {t['estimation']:.2f} | {t['keyframes']:.2f} | {t['save']:.2f} "
                      f"| {t['total']:.2f} | {1000 * t['flow'] / r['frames']:.1f} / {1000 * t['estimation'] / r['frames']:.1f} "
-                     f"| {dis:.2f} | {r['wall'] / dis:.2f} |")
+                     f"| {dis:.2f} | {r['wall'] / dis:.2f} | {r['smile_ratio']:.0f}× |")
     lines += ["", "Wall time includes process start-up, `import bpy`, the cached model load, placement "
               "and writing .blend, CSV and JSON. *flow s* counts each analysis-by-synthesis pass's "
               "synthesis warp and flow in the face box; *estimation s* the rest of the tracker "
               "(𝓜, robust pose, Kalman/IRLS correction, LQR, outputs). Goal: ≥ 60 frames/s end to end.",
+              "",
+              "*quality* is `$FACSPLUS_QUALITY` (`solver.pipeline.QUALITY_PRESETS`): `accurate` (the "
+              "default) runs two analysis-by-synthesis passes a frame at full resolution (this clip's "
+              "face is 259 px tall, under its 320 px cap); `fast` one pass with the face analysed at "
+              "160 px (frames downscaled ×0.62).  The last column is issue 6's real-footage check "
+              "(≥ 5× required).",
               "", f"Load average when the runs ended: {os.getloadavg()[0]:.1f} (shared machine)."]
     md = "\n".join(lines)
     print(md)
-    write_section("convert", md)
+    if not args.no_write:
+        write_section("convert", md)
     return 0
 
 

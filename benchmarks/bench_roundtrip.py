@@ -39,7 +39,10 @@ def main(argv=None) -> int:
     ap.add_argument("--insertion-shift", type=float, default=0.1)
     ap.add_argument("--stiffness", type=float, default=0.2)
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--quality", default="accurate", help="a solver.pipeline.QUALITY_PRESETS name")
     args = ap.parse_args(argv)
+    from solver.pipeline import quality_preset
+    quality, preset = quality_preset(args.quality)
     cases = [c for c in args.cases.split(",") if c]
     t0 = time.perf_counter()
     model = generic_face()
@@ -56,7 +59,7 @@ def main(argv=None) -> int:
             gen = (gm, gpl, gph) if kind == "perturbed" else (model, placement, physics)
             t1 = time.perf_counter()
             clip = make_clip(case, ref, *gen, FPS, frames=args.frames, seed=10 + i)
-            tr, out = analyse(clip, model, physics, placement, FPS)
+            tr, out = analyse(clip, model, physics, placement, FPS, **preset)
             s = scores(clip, out, tr)
             dt = time.perf_counter() - t1
             ok_lm = s["lm_rms"] <= s["lm_goal"]
@@ -76,7 +79,8 @@ def main(argv=None) -> int:
                     worst = (score, case)
     y = lambda b: "✓" if b else "✗"  # noqa: E731
     lines = [
-        "## Round trip: perturbed model → generic face (issue 5)",
+        "## Round trip: perturbed model → generic face (issue 5)" + ("" if quality == "accurate" else
+                                                                   f" — quality `{quality}`"),
         "",
         f"{machine_line()}.  skimage astronaut ×1.5 about the face ({ASTRONAUT_SIZE[0]}×{ASTRONAUT_SIZE[1]}), "
         f"{args.frames} frames at {FPS:g} fps per case (neutral, raised-cosine onset, apex, offset).  "
@@ -84,7 +88,9 @@ def main(argv=None) -> int:
         f"linear muscles' insertions moved by up to {args.insertion_shift:.0%} of their length, skin moduli and "
         f"per-region thickness changed by up to ±{args.stiffness:.0%}, full dynamic response "
         "(`physics.simulate`), dense Clough–Tocher warp with `cv2.remap`, head motion (≤ 3 px, ≤ 4°, ±4%), "
-        "noise σ = 2, mp4v encode/decode.  *same model* = the analysing face generated the clip.",
+        "noise σ = 2, mp4v encode/decode.  *same model* = the analysing face generated the clip.  "
+        f"Analysis preset `{quality}` ({', '.join(f'{k}={v:g}' for k, v in preset.items())}; "
+        "`solver.pipeline.QUALITY_PRESETS`).",
         "",
         "Goals: landmark / interior-vertex 2-D RMS ≤ max(0.25 px, 10% of the motion RMS); pose ≤ 0.3 px, 0.3°, "
         "0.3%; active groups r ≥ 0.9; inactive groups' peak ≤ 15% of the top active group's peak; left-only "
@@ -113,7 +119,7 @@ def main(argv=None) -> int:
     md = "\n".join(lines)
     print(md)
     if not args.no_write:
-        write_section("roundtrip", md)
+        write_section("roundtrip" if quality == "accurate" else f"roundtrip_{quality}", md)
     return 0
 
 

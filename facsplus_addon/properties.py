@@ -62,6 +62,7 @@ def apply_preferences(prefs=None) -> None:
         cache.set_default_cache_dir(folder or None)
     if prefs is not None:
         os.environ["FACSPLUS_THREADS"] = str(int(prefs.threads))
+        os.environ["FACSPLUS_QUALITY"] = prefs.quality
 
 
 def _update(self, context):
@@ -79,6 +80,13 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
         name="Worker Threads", default=min(2, os.cpu_count() or 1), min=1,
         max=max(1, os.cpu_count() or 1), update=_update,
         description="OpenCV threads used by the analysis (flow, decoding)")
+    quality: bpy.props.EnumProperty(
+        name="Analysis Quality", default="accurate", update=_update,
+        items=[("accurate", "Accurate", "Two analysis-by-synthesis passes a frame; faces analysed "
+                "at up to 320 px"),
+               ("fast", "Fast", "One pass a frame; faces analysed at up to 160 px "
+                "(about three times faster, less precise on fast or small motions)")],
+        description="Speed against precision of Analyze (the shell's $FACSPLUS_QUALITY)")
 
     def draw(self, context):
         col = self.layout.column()
@@ -89,6 +97,7 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
             col.label(text=f"Overridden by $FACSPLUS_CACHE_DIR = {os.environ['FACSPLUS_CACHE_DIR']}",
                       icon='ERROR')
         col.prop(self, "threads")
+        col.prop(self, "quality")
 
 
 CLASSES = (FACSPLUS_PG_settings, FACSPLUS_AP_preferences)

@@ -651,7 +651,7 @@ class FaceTracker:
         # canvas): computed on a grid 4× coarser (16× fewer pixels, 4× narrower kernel) and
         # interpolated back — the blur's own width dwarfs the coarse grid's spacing.
         s = max(3.0, 0.03 * max(cw, ch))
-        f = 4 if s >= 8.0 else 1
+        f = int(min(4, max(1, s // 2)))        # keeps the coarse grid's blur σ ≥ 2 px
         self._cf, self._cs = f, s / f
         self._csmall = (max(1, -(-cw // f)), max(1, -(-ch // f)))
         Ws = cv2.resize(W, self._csmall, interpolation=cv2.INTER_AREA) if f > 1 else W
@@ -798,16 +798,22 @@ class FaceTracker:
         y = (e_px @ self.L_inv.T).ravel()
         self.last_measurement = e_px          # (v, 2) placement px, for diagnostics
         Mlin = new_pose.matrix @ self.L                           # mm → frame px
-        Wm = np.empty((len(mi), 2, 2))
         Wi = Winfo[mi]
-        Wm[:, 0, 0], Wm[:, 0, 1], Wm[:, 1, 0], Wm[:, 1, 1] = Wi[:, 0], Wi[:, 1], Wi[:, 1], Wi[:, 2]
         # Λm(t) = 𝓜 Λv(t) + σ_model² I: a floor for what no flow covariance knows about — the
         # generic face's own error (shape, muscles) and the synthesis warp's interpolation.
+        # (Closed-form symmetric 2×2 inverses, (a, b, c) = [[a, b], [b, c]].)
+        a_, b_, c_ = Wi[:, 0], Wi[:, 1], Wi[:, 2]
         if self.o.model_sigma_px > 0:
-            Cv = np.linalg.inv(Wm + 1e-12 * np.eye(2)) + self.o.model_sigma_px ** 2 * np.eye(2)
-            Wm = np.linalg.inv(Cv)
-        Wmm = np.einsum("ji,njk,kl->nil", Mlin, Wm, Mlin)          # (A L)ᵀ Λ⁻¹ (A L)
-        W3 = np.stack([Wmm[:, 0, 0], Wmm[:, 0, 1], Wmm[:, 1, 1]], 1)
+            s2 = self.o.model_sigma_px ** 2
+            det = np.maximum(a_ * c_ - b_ * b_, 1e-24)
+            va, vb, vc = c_ / det + s2, -b_ / det, a_ / det + s2          # Λm = W⁻¹ + σ² I
+            det = va * vc - vb * vb
+            a_, b_, c_ = vc / det, -vb / det, va / det
+        # (A L)ᵀ Λm⁻¹ (A L) per vertex, A L = [[p, q], [r, t]].
+        (p_, q_), (r_, t_) = Mlin
+        W3 = np.stack([p_ * p_ * a_ + 2 * p_ * r_ * b_ + r_ * r_ * c_,
+                       p_ * q_ * a_ + (p_ * t_ + r_ * q_) * b_ + r_ * t_ * c_,
+                       q_ * q_ * a_ + 2 * q_ * t_ * b_ + t_ * t_ * c_], 1)
         return {"y": y, "W3": W3, "Mlin": Mlin, "pose": new_pose, "photometric": photometric, "Wi": Wi}
 
     def step(self, gray, flow=None, cov=None) -> FrameResult:

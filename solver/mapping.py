@@ -269,8 +269,8 @@ def map_motion(m: ImageMapping, flow_px: np.ndarray, cov_px: np.ndarray) -> Mapp
     region_info = m.R @ Wp
     region_flow = _solve2(region_info, m.R @ Wg)
     tr = region_info[:, 0] + region_info[:, 2]
-    cw = m.coarse_weights * tr[None, :]
-    coarse_v = (cw @ region_flow) / np.maximum(cw.sum(1, keepdims=True), 1e-300)
+    # Spread weighted by each region's information: (C diag(tr)) f / (C tr), without the n×80 product.
+    coarse_v = (m.coarse_weights @ (tr[:, None] * region_flow)) / np.maximum(m.coarse_weights @ tr, 1e-300)[:, None]
     # Fine level: residual through 𝓕 (barycentric weights ⊗ inverse covariance).
     resid = g - m.B @ coarse_v
     Wr = np.stack([Wp[:, 0] * resid[:, 0] + Wp[:, 1] * resid[:, 1],

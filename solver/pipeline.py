@@ -21,6 +21,30 @@ from .landmarks import LandmarkSet, parse_landmarks
 from .video import VideoError, VideoInfo, probe_video, read_frames, to_gray
 
 
+class QualityError(ValueError):
+    """An unknown analysis preset (``FACSPLUS_QUALITY`` or the ``quality`` argument)."""
+
+
+#: Analysis presets: analysis-by-synthesis passes per frame and the working resolution (the
+#: face's larger side, px; larger faces are analysed on downscaled frames, see
+#: ``estimation.WorkingScale``).  ``accurate`` is the default; ``fast`` trades the second pass
+#: and resolution for speed (figures in BENCHMARKS.md, "End to end").
+QUALITY_PRESETS = {
+    "accurate": {"iterations": 2, "max_face_px": 320.0},
+    "fast": {"iterations": 1, "max_face_px": 160.0},
+}
+DEFAULT_QUALITY = "accurate"
+
+
+def quality_preset(name: str | None = None) -> tuple[str, dict]:
+    """``(name, options)`` of a preset: ``name``, else ``$FACSPLUS_QUALITY``, else the default."""
+    name = (name or os.environ.get("FACSPLUS_QUALITY") or DEFAULT_QUALITY).strip().lower()
+    if name not in QUALITY_PRESETS:
+        raise QualityError(f"unknown quality {name!r} (FACSPLUS_QUALITY): use "
+                           + " or ".join(QUALITY_PRESETS))
+    return name, dict(QUALITY_PRESETS[name])
+
+
 class ConversionCancelled(Exception):
     """The user cancelled (ESC in Blender, Ctrl-C in a shell)."""
 
@@ -49,6 +73,7 @@ class ConversionResult:
     timings: dict = field(default_factory=dict)
     auto_placed: bool = False
     clipped_actuations: int = 0
+    quality: str = DEFAULT_QUALITY
 
     @property
     def frames_failed(self) -> int:
@@ -157,19 +182,24 @@ def _decoder(path: str, start: int, end: int | None, out: queue.Queue, stop: thr
 def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int | None = None,
                    end: int | None = None, *, progress: ProgressFn | None = None,
                    cancel: threading.Event | None = None, tracker_options: dict | None = None,
-                   video: VideoInfo | None = None) -> ConversionResult:
+                   video: VideoInfo | None = None, quality: str | None = None) -> ConversionResult:
     """Analyse ``video_path`` from the placement frame to ``end`` (inclusive); report ``start..end``.
 
     Thesis pipeline of Figure 5-11: the face is placed on the landmark frame F (§5.2; taken as
     neutral), then each following frame's flow in the face box drives the Kalman/LQR tracker (§5.4).
     ``start`` defaults to F; earlier than F is an error; later tracks from F and reports from
     ``start``.  Without ``landmarks`` the face is placed automatically on frame ``start`` (or 0).
+    ``quality`` names a :data:`QUALITY_PRESETS` entry (default ``$FACSPLUS_QUALITY`` or
+    ``accurate``); ``tracker_options`` override single ``FaceTracker`` options on top of it.
     """
-    from .estimation import FaceTracker
+    from .estimation import FaceTracker, WorkingScale
     from .facemodel import generic_face
     from .physics import face_physics
     from .placement import fit_face
 
+    quality, preset = quality_preset(quality)
+    options = {**preset, **(tracker_options or {})}
+    max_face_px = options.pop("max_face_px", None)
     _set_threads()
     timings = {"decode": 0.0, "placement": 0.0, "flow": 0.0, "estimation": 0.0}
     t_total = time.perf_counter()
@@ -193,6 +223,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
     model = generic_face()
     physics = face_physics(model)
     placement = fit_face(model, landmarks.points, video.image_size, frame=first)
+    working = WorkingScale(placement, max_face_px)
     timings["placement"] = time.perf_counter() - t0
 
     n_total = end - start + 1
@@ -233,10 +264,11 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
             index, ts, gray = item
             t0 = time.perf_counter()
             if tracker is None:
-                tracker = FaceTracker(model, physics, placement, gray, video.fps, **(tracker_options or {}))
-                result = tracker.neutral_result() if hasattr(tracker, "neutral_result") else None
+                tracker = FaceTracker(model, physics, working.placement, working.frame(gray), video.fps,
+                                      **options)
+                result = None
             else:
-                result = tracker.step(gray)
+                result = working.result(tracker.step(working.frame(gray)))
             step_time = time.perf_counter() - t0
             flow_time = getattr(tracker, "last_flow_seconds", 0.0) if result is not None else 0.0
             timings["flow"] += flow_time
@@ -274,7 +306,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
         modal=modal[sl], displacements=displacements[sl], landmarks_px=landmarks_px[sl],
         pose=pose[sl], innovation=innovation[sl], confidence=confidence[sl], success=success[sl],
         placement=placement, model=model, physics=physics, landmarks=landmarks, timings=timings,
-        auto_placed=auto, clipped_actuations=int(getattr(tracker, "clipped_count", 0)))
+        auto_placed=auto, clipped_actuations=int(getattr(tracker, "clipped_count", 0)), quality=quality)
 
 
 def metadata(result: ConversionResult, *, facsplus_version: str, blender_version: str | None,
@@ -288,8 +320,8 @@ def metadata(result: ConversionResult, *, facsplus_version: str, blender_version
         "video": result.video.as_dict(),
         "landmarks": result.landmarks.as_dict() if result.landmarks is not None else None,
         "range": [int(result.frames[0]), int(result.frames[-1])],
-        "parameters": {"auto_placed": result.auto_placed, "actuators": list(ACTUATOR_IDS),
-                       **(parameters or {})},
+        "parameters": {"auto_placed": result.auto_placed, "quality": result.quality,
+                       "actuators": list(ACTUATOR_IDS), **(parameters or {})},
         "timings_s": {k: round(float(result.timings.get(k, 0.0)), 4)
                       for k in ("decode", "flow", "estimation", "keyframes", "save", "total")},
         "frames_failed": result.frames_failed,

@@ -341,15 +341,24 @@ def make_clip(case: str, ref: np.ndarray, gen_model, gen_placement, gen_physics,
 # ------------------------------------------------------------------------------------------------
 # Analysis and scores
 # ------------------------------------------------------------------------------------------------
-def analyse(clip: Clip, model, physics, placement, fps: float, **tracker_options):
-    """Run :class:`~solver.estimation.FaceTracker` over a clip; returns per-frame arrays."""
-    from .estimation import FaceTracker
-    tr = FaceTracker(model, physics, placement, clip.frames[0], fps, **tracker_options)
-    res = [tr.neutral_result()]
+def analyse(clip: Clip, model, physics, placement, fps: float, *, max_face_px=None, **tracker_options):
+    """Run :class:`~solver.estimation.FaceTracker` over a clip; returns per-frame arrays.
+
+    ``max_face_px`` analyses at :class:`~solver.estimation.WorkingScale` as the pipeline does; the
+    tracker returned for :func:`scores` is then one in the clip's pixels (not stepped).
+    """
+    from .estimation import FaceTracker, WorkingScale
+    ws = WorkingScale(placement, max_face_px)
+    tr = FaceTracker(model, physics, ws.placement, ws.frame(clip.frames[0]), fps, **tracker_options)
+    res = [ws.result(tr.neutral_result())]
     qs = [np.zeros(tr.rm.k)]
     for f in clip.frames[1:]:
-        res.append(tr.step(f))
+        res.append(ws.result(tr.step(ws.frame(f))))
         qs.append(tr.est.x[:tr.rm.k].copy())     # the Kalman estimate in the reduced basis
+    if ws.s != 1.0:
+        clipped = tr.est.clip_count
+        tr = FaceTracker(model, physics, placement, clip.frames[0], fps, **tracker_options)
+        tr.est.clip_count = clipped
     return tr, {
         "q": np.array(qs),
         "actuations": np.array([r.actuations for r in res]),

@@ -398,6 +398,8 @@ def test_preferences_set_cache_folder_and_threads(addon, tmp_path, monkeypatch):
     cache = importlib.import_module(addon.__name__ + ".solver.cache")
     prefs = bpy.context.preferences.addons[addon.__name__].preferences
     monkeypatch.delenv("FACSPLUS_CACHE_DIR", raising=False)
+    monkeypatch.setenv("FACSPLUS_QUALITY", "accurate")     # restored after the test
+    monkeypatch.setenv("FACSPLUS_THREADS", "1")
     default = Path(props.default_cache_dir())
     assert default.is_dir() and Path(os.environ["BLENDER_USER_RESOURCES"]) in default.parents
     prefs.cache_dir = str(tmp_path / "mycache")
@@ -408,6 +410,11 @@ def test_preferences_set_cache_folder_and_threads(addon, tmp_path, monkeypatch):
     assert os.environ["FACSPLUS_THREADS"] == "1"
     prefs.threads = 2
     assert os.environ["FACSPLUS_THREADS"] == "2"
+    pipeline = importlib.import_module(addon.__name__ + ".solver.pipeline")
+    prefs.quality = "fast"
+    assert os.environ["FACSPLUS_QUALITY"] == "fast" and pipeline.quality_preset()[0] == "fast"
+    prefs.quality = "accurate"
+    assert pipeline.quality_preset() == ("accurate", pipeline.QUALITY_PRESETS["accurate"])
 
 
 def test_load_result_applies_shell_outputs(empty_scene, addon, clip, model, tmp_path):

@@ -108,6 +108,31 @@ def test_range_and_start_rules(main, smile_take, tmp_path, capfd):
     assert not (tmp_path / "e.csv").exists()
 
 
+def test_quality_presets_from_the_environment(main, smile_take, tmp_path, capfd, monkeypatch):
+    video, landmarks, _ = smile_take
+    from solver.outputs import read_csv
+
+    monkeypatch.setenv("FACSPLUS_QUALITY", "fast")      # one pass, the 190 px face analysed at 160 px
+    csv, js = tmp_path / "f.csv", tmp_path / "f.json"
+    assert main(["convert", str(video), "--landmarks", str(landmarks), "--csv", str(csv),
+                 "--json", str(js), "--quiet"]) == 0, capfd.readouterr().err
+    assert json.loads(js.read_text())["parameters"]["quality"] == "fast"
+    cols = read_csv(csv)
+    zyg = (cols["act_zygomatic_major_l"] + cols["act_zygomatic_major_r"]) / 2
+    assert zyg.max() > 0.3 and np.abs(cols["act_frontalis_medial_l"]).max() < 0.3 * zyg.max()
+    lm1 = np.array([[cols[f"lm_{n}_x"][1], cols[f"lm_{n}_y"][1]] for n in LANDMARK_NAMES])
+    placed = json.loads(Path(landmarks).read_text())["points"]
+    # the (still neutral) first tracked frame is reported in the video's pixels, not the working
+    # resolution's (a 0.84 scale would put it tens of pixels off)
+    assert np.abs(lm1 - np.array([placed[n] for n in LANDMARK_NAMES])).max() < 1.5
+    capfd.readouterr()
+    monkeypatch.setenv("FACSPLUS_QUALITY", "bogus")
+    assert main(["convert", str(video), "--landmarks", str(landmarks), "--csv", str(tmp_path / "b.csv")]) == 2
+    err = capfd.readouterr().err
+    assert "unknown quality 'bogus'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "b.csv").exists()
+
+
 def test_several_videos_use_landmarks_beside_them(main, smile_take, tmp_path, capfd):
     video, landmarks, _ = smile_take
     batch = tmp_path / "takes"
