@@ -134,7 +134,7 @@ def convert_one(video: Path, landmarks_path: Path | None, targets: dict[str, Pat
         timings = result.timings
         if "blend" in targets:
             t0 = time.perf_counter()
-            keyframe_s = write_blend(result, out.temp("blend"))
+            keyframe_s = write_blend(result, out.temp("blend"), quiet=quiet)
             timings["keyframes"] = keyframe_s
             timings["save"] = time.perf_counter() - t0 - keyframe_s
         timings["total"] = timings.get("total", 0.0) + timings.get("keyframes", 0.0) + timings.get("save", 0.0)
@@ -149,7 +149,7 @@ def convert_one(video: Path, landmarks_path: Path | None, targets: dict[str, Pat
             outputs.write_json(out.temp("json"), meta)
 
 
-def write_blend(result, path: Path) -> float:
+def write_blend(result, path: Path, quiet: bool = False) -> float:
     """Build the conversion's scene from an empty factory scene and save it; returns keyframe time."""
     import bpy
 
@@ -161,18 +161,28 @@ def write_blend(result, path: Path) -> float:
     keyframes = time.perf_counter() - t0
     # Saving over the reserved temporary would leave Blender's ".blend1" backup of it behind.
     path.unlink(missing_ok=True)
-    with _stdout_to_stderr():  # Blender's "Info: Saved ..." must not mix into a command's stdout
+    # Blender's "Info: Saved ..." must not mix into a command's stdout (nor appear with --quiet).
+    with _stdout_to_stderr(quiet):
         bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True, check_existing=False)
     return keyframes
 
 
 class _stdout_to_stderr:
-    """Send file descriptor 1 to 2 for a block (Blender prints from C, beyond ``sys.stdout``)."""
+    """Send file descriptor 1 to 2 (or nowhere) for a block (Blender prints from C, beyond
+    ``sys.stdout``)."""
+
+    def __init__(self, discard: bool = False):
+        self.discard = discard
 
     def __enter__(self):
         sys.stdout.flush()
         self._saved = os.dup(1)
-        os.dup2(2, 1)
+        if self.discard:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 1)
+            os.close(null)
+        else:
+            os.dup2(2, 1)
 
     def __exit__(self, *exc):
         sys.stdout.flush()

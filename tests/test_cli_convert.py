@@ -115,7 +115,8 @@ def test_quality_presets_from_the_environment(main, smile_take, tmp_path, capfd,
     monkeypatch.setenv("FACSPLUS_QUALITY", "fast")      # one pass, the 190 px face analysed at 160 px
     csv, js = tmp_path / "f.csv", tmp_path / "f.json"
     assert main(["convert", str(video), "--landmarks", str(landmarks), "--csv", str(csv),
-                 "--json", str(js), "--quiet"]) == 0, capfd.readouterr().err
+                 "--json", str(js), "--out", str(tmp_path / "f.blend"), "--quiet"]) == 0
+    assert capfd.readouterr().err == ""         # --quiet: not even Blender's "Info: Saved ..."
     assert json.loads(js.read_text())["parameters"]["quality"] == "fast"
     cols = read_csv(csv)
     zyg = (cols["act_zygomatic_major_l"] + cols["act_zygomatic_major_r"]) / 2
