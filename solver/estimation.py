@@ -516,10 +516,13 @@ def _flow_function():
 class TrackerOptions:
     n_modes: int = 20                   # eigenmodes in the reduced basis (plus the 36 static responses)
     flow_levels: int = 4
-    # Plain (not edge-aware) flow windows: the analysis-by-synthesis residual has no motion
-    # edges inside the face, and edge-aware windows cost round-trip accuracy (raise_brow 0.46 ->
-    # 0.92 px) and time on the face box; they serve the stereo-like motorcycle benchmark.
-    flow_options: dict = field(default_factory=lambda: {"edge": None})
+    # Edge-aware flow windows on the two finest levels only (σr = 0.5), plain windows below: a
+    # plain window spreads a small patch's motion (the inner brows of anger, the lip corners) over
+    # its neighbours and the estimate lags it; edge-aware windows on every level cost the forehead
+    # (raise_brow).  Round trip, perturbed landmarks px (plain → these), one pass: surprise
+    # 0.54 → 0.40, anger 0.84 → 0.62, raise_brow 0.49 → 0.48; two passes: anger 0.62 → 0.52,
+    # raise_brow 0.47 → 0.43 (edge-aware everywhere, one pass: raise_brow 0.92).
+    flow_options: dict = field(default_factory=lambda: {"edge": (0.5, 0.5, None)})
     pad: float = 0.15                   # face box padding for the flow roi (fraction of its size)
     correlation_area: float = 16.0      # px² over which flow errors are correlated (Λm inflation)
     min_support: float = 1.0            # pixel-equivalents for a vertex to be measured
