@@ -743,6 +743,9 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
 
     The symmetric gradient ``f_s = (∇a + ∇b_w)/2`` and ``f_t = b_w - a`` are carried doubled
     (``2 f_s``, ``2 f_t``) to save operations; the weight is rescaled so the posterior is unchanged.
+    ``photo = (1/gain, -offset/gain)`` corrects ``b`` photometrically (applied after the warp).
+    The level's full-resolution intermediates live in per-thread scratch images (:func:`_workspace`);
+    everything returned is freshly allocated.
     """
     h, w = a.shape
     pk, dk = (_P5, _D5c) if o["deriv"] == "5tap" else (_P3, _D3c)
@@ -914,14 +917,15 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
             cy, cx = slice(y0, y0 + ch), slice(x0, x0 + cw)
         else:
             cy, cx = slice(y0, y1), slice(x0, x1)
-        r = fx[cy, cx] * ddx
-        r += fy[cy, cx] * ddy
-        r -= nft[cy, cx]
-        u = wx[cy, cx] * r
+        R = _workspace(ddx.shape[0], ddx.shape[1], 2, tag="corr-r")
+        r = cv2.multiply(fx[cy, cx], ddx, dst=R[0])
+        cv2.accumulateProduct(fy[cy, cx], ddy, r)
+        r = cv2.subtract(r, nft[cy, cx], dst=r)
+        u = cv2.multiply(wx[cy, cx], r, dst=R[1])
         nb = max(3, int(round(np.sqrt(12.0) * sig)) | 1)
         vu = float(cv2.meanStdDev(u)[1][0, 0]) ** 2
         if vu > 0 and min(u.shape) > nb:
-            vub = float(cv2.meanStdDev(cv2.boxFilter(u, -1, (nb, nb), borderType=_BORDER))[1][0, 0]) ** 2
+            vub = float(cv2.meanStdDev(cv2.boxFilter(u, -1, (nb, nb), dst=R[0], borderType=_BORDER))[1][0, 0]) ** 2
             sc = np.float32(1.0 / float(np.clip(vub * nb * nb / vu, 1.0, nb * nb)))
     if calibrate and o["misfit"]:
         # Local model misfit: the window's normalised residual energy after the update,
