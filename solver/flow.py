@@ -817,7 +817,8 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
         i11, i12, i22 = j11 + q11, j12 + q12, j22 + q22
         inv = np.float32(1.0) / (i11 * i22 - i12 * i12)
         r1, r2 = m1 + qv1, m2 + qv2
-        return (i22 * r1 - i12 * r2) * inv, (i11 * r2 - i12 * r1) * inv, (i22 * inv, -i12 * inv, i11 * inv)
+        # (the covariance Λv = [[i22, -i12], [-i12, i11]]·inv is formed only for the returned solve)
+        return (i22 * r1 - i12 * r2) * inv, (i11 * r2 - i12 * r1) * inv, (i11, i12, i22, inv)
 
     # Full-resolution scratch images of this level, reused by every warp (and every call: see
     # _workspace): fewer large allocations and a smaller working set.
@@ -942,5 +943,5 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
             sc = mf if sc is None else mf * sc
     if sc is not None:
         vx, vy, cov = solve(j11 * sc, j12 * sc, j22 * sc, m1 * sc, m2 * sc)
-    c11, c12, c22 = cov
-    return vx, vy, c11, c12, c22
+    i11, i12, i22, inv = cov
+    return vx, vy, i22 * inv, -i12 * inv, i11 * inv
