@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "track it, recover the 36 muscle actuations, write the outputs.",
                        epilog="Environment: FACSPLUS_QUALITY=accurate (default: two analysis passes "
                        "a frame) or fast (one pass, faces analysed at up to 160 px); "
-                       "FACSPLUS_THREADS (OpenCV threads); FACSPLUS_CACHE_DIR (model cache).")
+                       "FACSPLUS_THREADS (OpenCV threads outside the tracking loop); FACSPLUS_CACHE_DIR (model cache).")
     c.add_argument("videos", nargs="+", metavar="VIDEO")
     c.add_argument("--landmarks", metavar="FILE", help="landmark JSON (default with several "
                    "videos: <stem>.landmarks.json beside each; else automatic placement)")

@@ -79,7 +79,8 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
     threads: bpy.props.IntProperty(
         name="Worker Threads", default=min(2, os.cpu_count() or 1), min=1,
         max=max(1, os.cpu_count() or 1), update=_update,
-        description="OpenCV threads used by the analysis (flow, decoding)")
+        description="OpenCV threads outside the tracking loop (automatic placement); the loop "
+                    "runs on one thread and the video decodes beside it")
     quality: bpy.props.EnumProperty(
         name="Analysis Quality", default="accurate", update=_update,
         items=[("accurate", "Accurate", "Two analysis-by-synthesis passes a frame; faces analysed "

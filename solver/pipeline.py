@@ -84,7 +84,8 @@ ProgressFn = Callable[[int, int, float], None]
 
 
 def _set_threads() -> None:
-    """Worker threads for OpenCV (``FACSPLUS_THREADS``; Blender's preference sets the variable)."""
+    """OpenCV threads outside the tracking loop (``FACSPLUS_THREADS``; Blender's preference sets
+    the variable): automatic placement, the video probe.  The loop itself runs on one thread."""
     value = os.environ.get("FACSPLUS_THREADS")
     if value:
         import cv2
@@ -92,15 +93,18 @@ def _set_threads() -> None:
         cv2.setNumThreads(max(1, int(value)))
 
 
-class _SingleThreadedBlas:
-    """Run the tracking loop with OpenBLAS on one thread, then restore the previous count.
+class _SingleThreadedTracking:
+    """Run the tracking loop with OpenBLAS and OpenCV on one thread, then restore both.
 
     The tracker's linear algebra is small (k = 56 … 112, 2254 × 56 products) and runs once or
     more per frame: a second BLAS thread only adds hand-off latency and competes with OpenCV's
     threads and the decoder (measured: estimation 75 → 140 ms/frame with two BLAS threads on the
-    loaded 2-core machine).  numpy and scipy each bundle an OpenBLAS; both are pinned through
-    their exported ``*_set_num_threads`` (what threadpoolctl does).  Elsewhere (no OpenBLAS found
-    in the process's maps, e.g. not Linux) this does nothing.
+    loaded 2-core machine).  Likewise OpenCV's own threads on the face box's small images
+    (``bench_convert``: 15.0 and 15.1 frames/s with one and two OpenCV threads at load 1, 20 and
+    14 frames/s at load 5); the second core decodes the video instead.  numpy and scipy
+    each bundle an OpenBLAS; both are pinned through their exported ``*_set_num_threads`` (what
+    threadpoolctl does).  Elsewhere (no OpenBLAS found in the process's maps, e.g. not Linux)
+    only OpenCV is pinned.
     """
 
     _SETTERS = ("openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads")
@@ -127,6 +131,9 @@ class _SingleThreadedBlas:
         return libs
 
     def __enter__(self):
+        import cv2
+        self._cv_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
         for lib in self._libraries():
             for set_name, get_name in zip(self._SETTERS, self._GETTERS):
                 setter, getter = getattr(lib, set_name, None), getattr(lib, get_name, None)
@@ -139,6 +146,8 @@ class _SingleThreadedBlas:
         return self
 
     def __exit__(self, *exc):
+        import cv2
+        cv2.setNumThreads(self._cv_threads)
         for setter, previous in self._restore:
             setter(max(1, previous))
         self._restore = []
@@ -248,7 +257,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
     tracker = None
     row = 0
     t_loop = time.perf_counter()
-    blas = _SingleThreadedBlas().__enter__()
+    blas = _SingleThreadedTracking().__enter__()
     try:
         while True:
             if cancel is not None and cancel.is_set():

@@ -208,3 +208,21 @@ def test_registered_blender_command_writes_the_same_outputs(addon, main, smile_t
 
     assert summary(tmp_path / "b.blend") == summary(tmp_path / "s.blend")
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+
+
+def test_tracking_loop_runs_opencv_on_one_thread_and_restores_it(smile_take, monkeypatch):
+    from solver.landmarks import load_landmarks
+    from solver.pipeline import run_conversion
+
+    video, landmarks, _ = smile_take
+    monkeypatch.delenv("FACSPLUS_THREADS", raising=False)
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(2)
+    seen = []
+    try:
+        run_conversion(video, load_landmarks(landmarks), end=3,
+                       progress=lambda done, total, fps: seen.append(cv2.getNumThreads()))
+        assert seen and set(seen) == {1}
+        assert cv2.getNumThreads() == 2
+    finally:
+        cv2.setNumThreads(before)
