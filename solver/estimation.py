@@ -22,9 +22,10 @@ Three loops in a reduced state (a full 3n-dimensional filter is too large, DESIG
   Kalman estimate; ``𝒢 = (R + BdᵀPcBd)⁻¹BdᵀPcAd`` from the steady-state Riccati equation
   (``scipy.linalg.solve_discrete_are``, solved off-line and cached, frame interval in the key).
   ``Q`` is the tracking error's energy (strain ``Ω²`` on q, kinetic ``I`` on q̇), ``R = ρ SᵀΩ²S``
-  the static strain energy of an actuation.  The feed-forward ``a_ff = F q̂`` is the least-squares
-  actuation whose static response best matches the estimate's visible (x, y) displacement, so a
-  constant estimate equal to the static response of ``a*`` yields ``a*`` (acceptance test).
+  the static strain energy of an actuation.  The feed-forward ``a_ff`` is the bounded (a ≥ 0)
+  actuation whose static response best matches the estimate's visible (x, y) displacement under a
+  sparsity prior scaled by the estimate's own unexplained motion (``ModalEstimator.feedforward``),
+  so a constant estimate equal to the static response of ``a*`` yields ``a*`` (acceptance test).
 """
 from __future__ import annotations
 
@@ -228,6 +229,15 @@ class EstimatorOptions:
     # working range's top.  Without the lower bound, 2-D-indistinguishable muscles trade off with
     # opposite signs (crosstalk).  ``None`` = unconstrained.
     feedforward_bounds: tuple | None = (0.0, 1.5)
+    # Sparsity prior of the feed-forward (ModalEstimator.feedforward): most of the 36 muscles are
+    # at rest in any expression, so a muscle is recruited only when the visible motion it would
+    # explain stands out of the estimate's noise level σ̂.  Threshold λ_i = z σ̂ w_i; z = 0: off.
+    # z = 20 measured on the round trip (benchmarks/bench_roundtrip.py; z 15-30 tried).
+    sparsity: float = 20.0
+    sparsity_eps: float = 0.2          # actuation scale ε of the log prior Σ log(a_i + ε)
+    # w_i: "response" = ‖visible static response of muscle i‖ (a threshold on the motion it
+    # explains); "actuation" = uniform (an exponential prior on a_i itself).
+    sparsity_weighting: str = "response"
 
 
 def box_least_squares(N: np.ndarray, b: np.ndarray, lo: float, hi: float, x0=None,
@@ -238,9 +248,19 @@ def box_least_squares(N: np.ndarray, b: np.ndarray, lo: float, hi: float, x0=Non
     squares ``min ‖R(a − lo) − c‖`` with ``Rᵀc = b − N lo``, solved by Lawson–Hanson
     (``scipy.optimize.nnls``).  Variables above ``hi`` are then fixed at ``hi`` and the rest re-solved
     (a few passes; the upper bound is rarely active in the working range).
+
+    ``x0`` (optional, e.g. the previous frame's solution) seeds a few active-set passes (Cholesky
+    solves on the free variables); their result is returned only if it satisfies the KKT conditions
+    (free variables inside the box, gradient ≥ 0 at ``lo`` and ≤ 0 at ``hi``), i.e. it is the same
+    unique minimiser, else the Lawson–Hanson path above runs.  Consecutive frames rarely change
+    the active set much.
     """
     from scipy.optimize import nnls
     n = len(b)
+    if x0 is not None:
+        a = _box_warm_start(N, b, float(lo), float(hi), np.asarray(x0, dtype=np.float64))
+        if a is not None:
+            return a
     a = np.full(n, float(lo))
     upper = np.zeros(n, bool)
     for _ in range(max(1, iterations)):
@@ -259,6 +279,33 @@ def box_least_squares(N: np.ndarray, b: np.ndarray, lo: float, hi: float, x0=Non
             break
         upper = (upper & ~release) | over
     return np.clip(a, lo, hi)
+
+
+def _box_warm_start(N, b, lo, hi, x0, passes: int = 4):
+    """:func:`box_least_squares` by active-set updates from ``x0``'s active set (a few passes), or
+    None.  A result is returned only when it satisfies the KKT conditions, so it is the minimiser."""
+    span = hi - lo
+    at_lo = x0 <= lo + 1e-9 * span
+    at_hi = ~at_lo & (x0 >= hi - 1e-9 * span)
+    tol = 1e-10 * max(1.0, float(np.abs(b).max()))
+    for _ in range(passes):
+        free = ~(at_lo | at_hi)
+        a = np.where(at_hi, hi, lo).astype(np.float64)
+        if free.any():
+            rhs = b[free] - N[np.ix_(free, ~free)] @ a[~free]
+            try:
+                L = np.linalg.cholesky(N[np.ix_(free, free)])
+            except np.linalg.LinAlgError:
+                return None
+            a[free] = sla.cho_solve((L, True), rhs)
+        g = N @ a - b
+        below, above = free & (a < lo), free & (a > hi)
+        release = (at_lo & (g < -tol)) | (at_hi & (g > tol))
+        if not (below.any() or above.any() or release.any()):
+            return a
+        at_lo = (at_lo & ~release) | below
+        at_hi = (at_hi & ~release) | above
+    return None
 
 
 def _syrk(A: np.ndarray) -> np.ndarray:
@@ -295,9 +342,22 @@ class ModalEstimator:
         Pxy = model.Phi[xy_rows]
         Wd = Pxy.T @ Pxy                                   # displacement metric on q
         S = model.S
-        N = S.T @ Wd @ S
-        N = N + o.ridge * np.trace(N) / len(N) * np.eye(len(N))
+        N0 = S.T @ Wd @ S
+        N = N0 + o.ridge * np.trace(N0) / len(N0) * np.eye(len(N0))
         self.N, self.Fb = N, S.T @ Wd                      # normal equations of the feed-forward
+        self.Wd, self.n_visible = Wd, len(xy_rows)
+        # Sparsity weights (feedforward): each muscle's visible static response norm ‖Ψ_xy S_i‖
+        # (mm per unit actuation), or their mean for a prior uniform in actuation.
+        nrm = np.sqrt(np.diag(N))
+        if o.sparsity_weighting not in ("response", "actuation"):
+            raise EstimationError(f"sparsity_weighting must be 'response' or 'actuation', got "
+                                  f"{o.sparsity_weighting!r}")
+        self._sparsity_w = nrm if o.sparsity_weighting == "response" else np.full(len(nrm), nrm.mean())
+        # Exact (pseudo-inverse, not ridged) projection onto the muscles' static span, for the
+        # noise level σ̂ of what no actuation explains.
+        ev, V = np.linalg.eigh(0.5 * (N0 + N0.T))
+        keep = ev > 1e-12 * ev.max()
+        self._span_solve = (V[:, keep] / ev[keep]) @ V[:, keep].T @ self.Fb      # (36, k)
         self.F = np.linalg.solve(N, self.Fb)               # (36, k): unconstrained a_ff = F q̂
         self.Pi = S @ self.F                               # projection onto the muscles' static span
         # Process noise Λp = Bd Σa Bdᵀ + residual (Eq. 5.4's G n_p); residual in mm RMS per mode.
@@ -317,15 +377,63 @@ class ModalEstimator:
         self.P = self.Qp.copy()           # the placement frame is neutral and well known
         self.a = np.zeros(N_ACTUATORS)
         self.clip_count = 0
+        # Feed-forward: last frame's solution (warm start) and the estimate at which the log
+        # prior is linearised (the same vector; kept apart for clarity).
+        self._ff_state = [None, np.zeros(N_ACTUATORS)]
 
     def feedforward(self, q: np.ndarray) -> np.ndarray:
-        """``a_ff``: the actuation whose static response best matches the visible displacement of
-        ``Ψ q`` (least squares in the x/y displacement metric, within the feed-forward bounds)."""
+        """``a_ff``: the actuation whose static response best explains the visible (x, y)
+        displacement of ``Ψ q`` within the feed-forward bounds, under a sparsity prior.
+
+        The MAP estimate ``argmin_a ½ ‖Ψ_xy (S a − q)‖² + Σ_i λ_i ε log(a_i + ε)`` on ``a ≥ 0``;
+        it is the reference ``X_ref = [S a_ff, ·]`` that the regulator of Eq. 5.10–5.12 makes the
+        synthesis model track, and through ``Bd a`` in :meth:`predict` (certainty equivalence) it is
+        also the Kalman filter's input, so the prior shapes the estimate ``q̂`` as well.
+
+        * **Why a prior.**  In 2-D, several muscles explain nearly the same image motion (the
+          buccinator and risorius beside a moved zygomatic insertion, the sphincter beside the lip
+          seam's flow error); a bounded least-squares fit spreads the motion over all of them, so
+          inactive groups light up even with the analysing model itself generating the clip.
+          Facial expressions use few muscles: the log prior Σ log(a_i + ε) (a scale mixture that
+          favours exact zeros) says so.  Its majorise–minimise step is a weighted L1 term with
+          weights ``ε / (a_i + ε)`` at the current estimate (Candès, Wakin & Boyd 2008), i.e. the
+          linear term ``b → b − λ ⊙ w`` of :func:`box_least_squares` (a ≥ 0).  One step per frame,
+          at the previous frame's estimate: actuations change little in a frame interval.
+        * **Threshold.**  ``λ_i = z σ̂ ‖Ψ_xy S_i‖``: a muscle at rest is recruited only when the
+          estimate's unexplained displacement projected on its normalised visible response exceeds
+          ``z σ̂`` — the universal-threshold form of the lasso (Donoho & Johnstone) with the noise
+          level estimated from the data (as in the scaled lasso, Sun & Zhang 2012): ``σ̂`` = RMS
+          (mm per visible coordinate) of the part of ``Ψ_xy q`` *outside* the span of the 36 static
+          responses, which no actuation can explain (flow error, model mismatch).  ``z`` is large
+          because flow errors are correlated over the flow's windows: a projection averages far
+          fewer independent errors than it has coordinates.  The threshold scales with each
+          muscle's visible response, so it is the same test for a small muscle (palpebral
+          orbicularis, depressor labii) as for a large one; a prior uniform in actuation
+          (``sparsity_weighting="actuation"``) measured worse: it favours large-response muscles
+          (anger's palpebral read as orbital orbicularis, landmark RMS 0.40 → 0.56 px).
+        * **Consequences.**  The estimator is scale-equivariant (σ̂ and the data scale together);
+          an estimate that is *exactly* a static response has σ̂ = 0, so the prior vanishes and
+          ``a*`` is recovered exactly (the acceptance test of Figure 5-11's loop (c)).
+
+        Stateful: the prior is linearised at the previous call's result (one call per frame, from
+        :meth:`control`; :meth:`reset` clears it).  ``sparsity = 0`` gives the plain bounded least
+        squares; unbounded feed-forward (``feedforward_bounds=None``) has no prior (it needs a ≥ 0).
+        """
         b = self.Fb @ q
         if self.o.feedforward_bounds is None:
             return np.linalg.solve(self.N, b)
         lo, hi = self.o.feedforward_bounds
-        return box_least_squares(self.N, b, lo, hi, x0=np.clip(self.a, lo, hi))
+        warm, a_prev = self._ff_state
+        lam = 0.0
+        if self.o.sparsity > 0:
+            r = q - self.model.S @ (self._span_solve @ q)          # outside the muscles' span
+            lam = self.o.sparsity * float(np.sqrt(max(r @ self.Wd @ r, 0.0) / self.n_visible))
+        if lam > 0:
+            eps = self.o.sparsity_eps
+            b = b - lam * self._sparsity_w * (eps / (np.maximum(a_prev, 0.0) + eps))
+        a = box_least_squares(self.N, b, lo, hi, x0=warm)
+        self._ff_state = [a, a]
+        return a
 
     def reference(self, x: np.ndarray, a_ff: np.ndarray) -> np.ndarray:
         """``X_ref``: the static response of ``a_ff`` and the estimate's velocity projected on the

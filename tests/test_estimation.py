@@ -129,3 +129,61 @@ def test_box_least_squares_matches_scipy():
         got = box_least_squares(A.T @ A, A.T @ y, 0.0, 1.5)
         assert 0.5 * np.sum((A @ got - y) ** 2) <= 0.5 * np.sum((A @ ref - y) ** 2) + 1e-9
         assert got.min() >= 0.0 and got.max() <= 1.5
+
+
+def test_box_least_squares_warm_start_gives_the_same_minimiser():
+    rng = np.random.default_rng(11)
+    for _ in range(6):
+        A = rng.normal(size=(80, 36)) @ np.diag(np.logspace(0, -2, 36))
+        N = A.T @ A
+        b = A.T @ rng.normal(size=80)
+        cold = box_least_squares(N, b, 0.0, 1.5)
+        for x0 in (cold, np.zeros(36), rng.uniform(0, 1.5, 36), np.full(36, 1.5)):
+            warm = box_least_squares(N, b, 0.0, 1.5, x0=x0)
+            assert np.allclose(warm, cold, atol=1e-8 * max(1.0, np.abs(cold).max()))
+
+
+def test_sparsity_prior_suppresses_crosstalk_but_keeps_the_active_muscles(model):
+    """The feed-forward's sparsity prior: motion the muscles cannot explain (an estimate error
+    spread over the whole basis) no longer lights up inactive muscles, the active ones stay."""
+    rng = np.random.default_rng(12)
+    plain = ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity=0.0))
+    prior = ModalEstimator(model, 1 / 30)
+    assert prior.o.sparsity > 0                      # on by default
+    a_true = np.zeros(36)
+    on = [3, 10, 20]
+    a_true[on] = [0.8, 0.5, 0.4]
+    off = np.setdiff1d(np.arange(36), on)
+    leak_plain, leak_prior, err_prior = [], [], []
+    for trial in range(5):
+        q_true = model.S @ a_true
+        # An estimate error of 3% of the motion (visible RMS), spread over the whole basis.
+        d = rng.normal(size=model.k)
+        d *= 0.03 * np.sqrt((q_true @ prior.Wd @ q_true) / (d @ prior.Wd @ d))
+        q = q_true + d
+        prior.reset()
+        for _ in range(3):                           # a few frames: the log prior's linearisation settles
+            a_map = prior.feedforward(q)
+        a_ls = plain.feedforward(q)
+        leak_plain.append(a_ls[off].sum())
+        leak_prior.append(a_map[off].sum())
+        err_prior.append(np.abs(a_map[on] - a_true[on]).max())
+    assert np.mean(leak_prior) < 0.5 * np.mean(leak_plain), (leak_prior, leak_plain)
+    assert max(err_prior) < 0.15, err_prior
+
+
+def test_sparsity_prior_is_scale_equivariant_and_vanishes_on_exact_static_responses(model):
+    rng = np.random.default_rng(13)
+    est = ModalEstimator(model, 1 / 30)
+    q = model.S @ rng.uniform(0, 0.2, 36) + 0.02 * rng.normal(size=model.k)
+    est.reset()
+    a1 = est.feedforward(q)
+    assert a1.max() < 0.7                            # the upper bound stays inactive at 2×
+    est.reset()
+    a2 = est.feedforward(2.0 * q)
+    # Threshold λ = z σ̂ w scales with the data: twice the motion, twice the actuations.
+    assert np.allclose(a2, 2.0 * a1, atol=1e-6 * max(1.0, np.abs(a2).max()))
+    # An estimate that is exactly a static response has no unexplained part: σ̂ = 0, no prior.
+    a_star = rng.uniform(0.0, 1.2, 36)
+    est.reset()
+    assert np.allclose(est.feedforward(model.S @ a_star), a_star, atol=0.02 * a_star.max())
