@@ -5,6 +5,7 @@ stiffness; see ``solver/roundtrip.py``) and by the analysing model itself ("same
 with the same head motion, camera noise (σ = 2) and mp4v round trip.
 
     .venv/bin/python benchmarks/bench_roundtrip.py [--cases smile,anger] [--frames 40] [--no-write]
+        [--sparsity Z]   (the feed-forward's sparsity prior z, 0 = off; default: EstimatorOptions')
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from benchmarks._report import machine_line, write_section  # noqa: E402
+from solver.estimation import EstimatorOptions  # noqa: E402
 from solver.facemodel import generic_face  # noqa: E402
 from solver.physics import face_physics  # noqa: E402
 from solver.roundtrip import (ASTRONAUT_LANDMARKS, ASTRONAUT_SIZE, CASES, analyse, astronaut_frame,  # noqa: E402
@@ -39,8 +41,11 @@ def main(argv=None) -> int:
     ap.add_argument("--insertion-shift", type=float, default=0.1)
     ap.add_argument("--stiffness", type=float, default=0.2)
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--sparsity", type=float, default=None,
+                    help="feed-forward sparsity prior z (EstimatorOptions.sparsity; 0 = off)")
     args = ap.parse_args(argv)
     cases = [c for c in args.cases.split(",") if c]
+    est_opts = EstimatorOptions() if args.sparsity is None else EstimatorOptions(sparsity=args.sparsity)
     t0 = time.perf_counter()
     model = generic_face()
     physics = face_physics(model)
@@ -56,7 +61,7 @@ def main(argv=None) -> int:
             gen = (gm, gpl, gph) if kind == "perturbed" else (model, placement, physics)
             t1 = time.perf_counter()
             clip = make_clip(case, ref, *gen, FPS, frames=args.frames, seed=10 + i)
-            tr, out = analyse(clip, model, physics, placement, FPS)
+            tr, out = analyse(clip, model, physics, placement, FPS, estimator=est_opts)
             s = scores(clip, out, tr)
             dt = time.perf_counter() - t1
             ok_lm = s["lm_rms"] <= s["lm_goal"]
@@ -84,7 +89,9 @@ def main(argv=None) -> int:
         f"linear muscles' insertions moved by up to {args.insertion_shift:.0%} of their length, skin moduli and "
         f"per-region thickness changed by up to ±{args.stiffness:.0%}, full dynamic response "
         "(`physics.simulate`), dense Clough–Tocher warp with `cv2.remap`, head motion (≤ 3 px, ≤ 4°, ±4%), "
-        "noise σ = 2, mp4v encode/decode.  *same model* = the analysing face generated the clip.",
+        "noise σ = 2, mp4v encode/decode.  *same model* = the analysing face generated the clip.  "
+        f"Feed-forward sparsity prior z = {est_opts.sparsity:g} (`EstimatorOptions.sparsity`, "
+        f"{est_opts.sparsity_weighting} weighting; 0 = plain bounded least squares).",
         "",
         "Goals: landmark / interior-vertex 2-D RMS ≤ max(0.25 px, 10% of the motion RMS); pose ≤ 0.3 px, 0.3°, "
         "0.3%; active groups r ≥ 0.9; inactive groups' peak ≤ 15% of the top active group's peak; left-only "

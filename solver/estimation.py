@@ -409,8 +409,9 @@ class ModalEstimator:
           fewer independent errors than it has coordinates.  The threshold scales with each
           muscle's visible response, so it is the same test for a small muscle (palpebral
           orbicularis, depressor labii) as for a large one; a prior uniform in actuation
-          (``sparsity_weighting="actuation"``) measured worse: it favours large-response muscles
-          (anger's palpebral read as orbital orbicularis, landmark RMS 0.40 → 0.56 px).
+          (``sparsity_weighting="actuation"``) measured worse at the same z = 20: it favours
+          large-response muscles (anger's palpebral read as orbital orbicularis, same-model
+          landmark RMS 0.45 → 0.57 px; the combination's small depressor labii lost, r −0.18).
         * **Consequences.**  The estimator is scale-equivariant (σ̂ and the data scale together);
           an estimate that is *exactly* a static response has σ̂ = 0, so the prior vanishes and
           ``a*`` is recovered exactly (the acceptance test of Figure 5-11's loop (c)).
