@@ -40,3 +40,22 @@ def test_perturbed_smile_round_trip(tmp_path):
     assert s["r"][1] >= 0.9
     # The jaw did not move.
     assert s["leak"][6] <= 0.15
+
+
+@pytest.mark.slow
+def test_same_model_smile_has_no_crosstalk_into_inactive_groups(tmp_path):
+    """With the analysing face itself generating the clip, the only errors are the flow's and the
+    codec's: the feed-forward's sparsity prior keeps them out of the groups the smile does not use
+    (on this clip the plain bounded fit, ``EstimatorOptions(sparsity=0)``, puts 30% of the smile's
+    peak into the mouth sphincter; with the prior < 5%)."""
+    model = generic_face()
+    physics = face_physics(model)
+    ref = astronaut_frame()
+    placement = fit_face(model, LANDMARKS, (ref.shape[1], ref.shape[0]))
+    clip = make_clip("smile", ref, model, placement, physics, 30.0, frames=26, seed=3, workdir=tmp_path)
+    tracker, out = analyse(clip, model, physics, placement, 30.0)
+    s = scores(clip, out, tracker)
+    assert s["frames_failed"] == 0
+    assert max(s["leak"].values()) <= 0.15, s["leak"]
+    assert all(v >= 0.9 for v in s["r"].values()), s["r"]
+    assert s["lm_rms"] <= s["lm_goal"], s
