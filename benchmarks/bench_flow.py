@@ -38,9 +38,15 @@ BOX_VARIANTS = [("defaults", {}), ("plain", dict(edge=None, drop_outside=False))
                 ("plain_drop", dict(edge=None)), ("edgefine", dict(edge=(0.5, 0.5, None)))]
 
 # The tracker's call: a 640x360 frame (face_small rows 10:370, columns mirrored out to 640) and its
-# 220x340 face box (x0, y0, x1, y1); FaceTracker passes edge=None (TrackerOptions.flow_options).
+# 220x340 face box (x0, y0, x1, y1), with FaceTracker's own levels and options (TrackerOptions), plain
+# windows and estimate_flow's defaults beside them.
 ROI_BOX = (210, 10, 430, 350)
-ROI_VARIANTS = [("tracker", dict(edge=None)), ("defaults", {})]
+
+
+def _roi_variants():
+    from solver.estimation import TrackerOptions
+    t = TrackerOptions()
+    return t.flow_levels, [("tracker", dict(t.flow_options)), ("plain", dict(edge=None)), ("defaults", {})]
 
 
 def _roi_frame(x):
@@ -160,12 +166,13 @@ def _interleaved_worker(out_path, rounds):
     res["face_box_256"] = {m: {"ms": 1000.0 * float(np.median(times[m])), "ratio": float(np.median(ratios[m])),
                                "epe": float(sum(a for a, _ in epes[m]) / sum(n for _, n in epes[m]))}
                            for m, _, _ in box}
-    # The tracker's actual call: estimate_flow(synth, frame, 4, roi=box, edge=None) on a 640x360
-    # frame with a 220x340 face box; DIS medium runs on the bare box (what it would have to do).
+    # The tracker's actual call: estimate_flow(synth, frame, levels, roi=box, **flow_options) on a
+    # 640x360 frame with a 220x340 face box; DIS medium runs on the bare box (what it would have to do).
     x0, y0, x1, y1 = ROI_BOX
+    roi_levels, roi_variants = _roi_variants()
     roi_m = [("dis_medium_box", "u8box", lambda a, b: dis.calc(a, b, None))]
-    roi_m += [(label, "f32", (lambda o: lambda a, b: estimate_flow(a, b, 4, roi=ROI_BOX, **o)[0][y0:y1, x0:x1])(opts))
-              for label, opts in ROI_VARIANTS]
+    roi_m += [(label, "f32", (lambda o: lambda a, b: estimate_flow(a, b, roi_levels, roi=ROI_BOX, **o)[0][y0:y1, x0:x1])(opts))
+              for label, opts in roi_variants]
     times = {m: [] for m, _, _ in roi_m}
     epes = {m: [] for m, _, _ in roi_m}
     ratios = {m: [] for m, _, _ in roi_m}
@@ -304,15 +311,16 @@ def box_table(inter):
                  "~250 px); `FaceTracker` passes `TrackerOptions.flow_options` to `estimate_flow`.")
     r = inter["face_roi"]
     x0, y0, x1, y1 = ROI_BOX
-    lines += ["", f"The tracker's own call, `estimate_flow(synth, frame, 4, roi=box, edge=None)`: 640×360 frames "
+    roi_levels, roi_variants = _roi_variants()
+    lines += ["", f"The tracker's own call, `estimate_flow(synth, frame, {roi_levels}, roi=box, **TrackerOptions.flow_options)`: 640×360 frames "
               f"(face_small rows 10:370, columns mirrored out to 640) with a {x1 - x0}×{y1 - y0} box; DIS medium "
               "computes the flow of the bare box (the same crop); EPE inside the box.", "",
               "| method | options | EPE px (box) | ms | × DIS medium on the box |", "|---|---|---|---|---|",
               f"| dis_medium on the {x1 - x0}×{y1 - y0} crop | preset MEDIUM | {r['dis_medium_box']['epe']:.3f} | "
               f"{r['dis_medium_box']['ms']:.1f} | 1.00 |"]
-    for label, opts in ROI_VARIANTS:
+    for label, opts in roi_variants:
         o = ", ".join(f"{k}={v}" for k, v in opts.items()) or "defaults"
-        lines.append(f"| estimate_flow(levels=4, roi=box) {label} | {o} | {r[label]['epe']:.3f} | {r[label]['ms']:.1f} | "
+        lines.append(f"| estimate_flow(levels={roi_levels}, roi=box) {label} | {o} | {r[label]['epe']:.3f} | {r[label]['ms']:.1f} | "
                      f"{r[label]['ratio']:.2f} |")
     return "\n".join(lines)
 
