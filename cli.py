@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Analyse each VIDEO: place the face (landmarks or automatic), "
                        "track it, recover the 36 muscle actuations, write the outputs.",
                        epilog="Environment: FACSPLUS_QUALITY=accurate (default: two analysis passes "
-                       "a frame) or fast (one pass, faces analysed at up to 160 px); "
+                       "a frame) or fast (one pass, faces analysed at up to 200 px); "
                        "FACSPLUS_THREADS (OpenCV threads outside the tracking loop); FACSPLUS_CACHE_DIR (model cache).")
     c.add_argument("videos", nargs="+", metavar="VIDEO")
     c.add_argument("--landmarks", metavar="FILE", help="landmark JSON (default with several "

@@ -129,7 +129,7 @@ def main(argv=None) -> int:
               "*quality* is `$FACSPLUS_QUALITY` (`solver.pipeline.QUALITY_PRESETS`): `accurate` (the "
               "default) runs two analysis-by-synthesis passes a frame at full resolution (this clip's "
               "face is 259 px tall, under its 320 px cap); `fast` one pass with the face analysed at "
-              "160 px (frames downscaled ×0.62).  The last column is issue 6's real-footage check "
+              "200 px (frames downscaled ×0.77).  The last column is issue 6's real-footage check "
               "(≥ 5× required).",
               "", f"Load average when the runs ended: {os.getloadavg()[0]:.1f} (shared machine)."]
     md = "\n".join(lines)

@@ -85,7 +85,7 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
         name="Analysis Quality", default="accurate", update=_update,
         items=[("accurate", "Accurate", "Two analysis-by-synthesis passes a frame; faces analysed "
                 "at up to 320 px"),
-               ("fast", "Fast", "One pass a frame; faces analysed at up to 160 px "
+               ("fast", "Fast", "One pass a frame; faces analysed at up to 200 px "
                 "(about three times faster, less precise on fast or small motions)")],
         description="Speed against precision of Analyze (the shell's $FACSPLUS_QUALITY)")
 

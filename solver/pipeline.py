@@ -28,10 +28,12 @@ class QualityError(ValueError):
 #: Analysis presets: analysis-by-synthesis passes per frame and the working resolution (the
 #: face's larger side, px; larger faces are analysed on downscaled frames, see
 #: ``estimation.WorkingScale``).  ``accurate`` is the default; ``fast`` trades the second pass
-#: and resolution for speed (figures in BENCHMARKS.md, "End to end").
+#: and resolution for speed (figures in BENCHMARKS.md, "End to end" and "Round trip").  Below
+#: ~170 px a raised brow is lost in one pass (round trip raise_brow 0.5 px at 175-185 px, 0.8-1.0
+#: px at 140-168 px), hence 200.
 QUALITY_PRESETS = {
     "accurate": {"iterations": 2, "max_face_px": 320.0},
-    "fast": {"iterations": 1, "max_face_px": 160.0},
+    "fast": {"iterations": 1, "max_face_px": 200.0},
 }
 DEFAULT_QUALITY = "accurate"
 

@@ -112,7 +112,10 @@ def test_quality_presets_from_the_environment(main, smile_take, tmp_path, capfd,
     video, landmarks, _ = smile_take
     from solver.outputs import read_csv
 
-    monkeypatch.setenv("FACSPLUS_QUALITY", "fast")      # one pass, the 190 px face analysed at 160 px
+    import facsplus.solver.pipeline as shell_pipeline   # the package the command line runs
+
+    monkeypatch.setenv("FACSPLUS_QUALITY", "fast")      # one pass; the 190 px face analysed at 160 px
+    monkeypatch.setitem(shell_pipeline.QUALITY_PRESETS["fast"], "max_face_px", 160.0)
     csv, js = tmp_path / "f.csv", tmp_path / "f.json"
     assert main(["convert", str(video), "--landmarks", str(landmarks), "--csv", str(csv),
                  "--json", str(js), "--out", str(tmp_path / "f.blend"), "--quiet"]) == 0
