@@ -859,7 +859,9 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
         # neighbours fully about the centre (β = 1) is the constant-flow window: smooth but biased
         # where the flow varies; about their own v_i (β = 0) is unbiased but leaves high-frequency
         # errors undamped.  β blends: data term J v - m, m = Σ w f_s (β f_s·v_i - ft_i) + (1-β) J v.
-        g = cv2.multiply(fx, fvx, dst=W[6])
+        # (strided levels: E v is dead after this, so g takes its image and E v_y's is the products'
+        # scratch below -- two images fewer to touch per warp; unstrided: fvx is the state itself)
+        g = cv2.multiply(fx, fvx, dst=W[6] if up is None else fvx)
         cv2.accumulateProduct(fy, fvy, g)
         g = cv2.scaleAdd(g, float(beta), nft, dst=g)    # β f_s·v_i - f_t
         last = it == nwarps - 1
@@ -874,7 +876,7 @@ def _level(a, b, vpx, vpy, P, nwarps, sig, lam_ft, o, stride=1, calibrate=True, 
             # each product straight down to the solution grid through one scratch image
             prods = []
             for i, (p, q) in enumerate(pairs):
-                x = cv2.multiply(p, q, dst=W[7])
+                x = cv2.multiply(p, q, dst=fvy)
                 if i == 5:
                     np.multiply(x, wg, out=x)
                 x = cv2.pyrDown(x, dst=half, dstsize=sizes[1])
