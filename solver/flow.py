@@ -108,8 +108,10 @@ cProfile/line timing at one thread; the bicubic warp is a quarter of them and is
   large blocks to the system, e.g. Blender's); quantiles and medians by one partial sort.
 
 Those keep the results of the straightforward implementation (same EPE and calibration to 4
-digits on flowbench) at ~0.8× its time: 0.70 / 0.66 / 0.65× DIS medium (face_small / face_large /
-moto_small, ``benchmarks/bench_flow.py`` interleaved at one thread; 0.87 / 0.89 / 0.84 before).  Measured and rejected: fixed-point maps
+digits on flowbench) at ~0.8× its time: 0.61 / 0.61 / 0.61× DIS medium (face_small / face_large /
+moto_small, ``benchmarks/bench_flow.py`` interleaved at one thread, load ~1; 0.65–0.72 in runs on
+the loaded shared machine; 0.84–0.89 before).  The tracker's roi call (220×340 box of a 640×360
+frame, levels=4): 0.9× DIS medium on the bare box, against 1.1× before.  Measured and rejected: fixed-point maps
 (``cv2.convertMaps``: remap's float path converts to the same 1/32 px fixed point internally, no
 gain), relative remap maps (4× slower), horizontal banding for cache locality (no gain), a
 frozen-gradient second warp (face_large EPE 0.145 → 0.22), a smaller correlation region (EPE
