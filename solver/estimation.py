@@ -625,13 +625,14 @@ def _flow_function():
 class TrackerOptions:
     n_modes: int = 20                   # eigenmodes in the reduced basis (plus the 36 static responses)
     flow_levels: int = 4
-    # Edge-aware flow windows on the two finest levels only (σr = 0.5), plain windows below: a
-    # plain window spreads a small patch's motion (the inner brows of anger, the lip corners) over
-    # its neighbours and the estimate lags it; edge-aware windows on every level cost the forehead
-    # (raise_brow).  Round trip, perturbed landmarks px (plain → these), one pass: surprise
-    # 0.54 → 0.40, anger 0.84 → 0.62, raise_brow 0.49 → 0.48; two passes: anger 0.62 → 0.52,
-    # raise_brow 0.47 → 0.43 (edge-aware everywhere, one pass: raise_brow 0.92).
-    flow_options: dict = field(default_factory=lambda: {"edge": (0.5, 0.5, None)})
+    # Plain (not edge-aware) flow windows.  Measured on the round trip (perturbed landmark RMS px,
+    # with the feed-forward's sparsity prior), plain → edge-aware on the two finest levels (σr 0.5):
+    # two passes raise_brow 0.38 → 0.42, combination 0.36 → 0.47, anger 0.66 → 0.52, and the
+    # combination's / same-model disgust's crosstalk 0.13 / 0.08 → 0.16 / 0.15; one pass
+    # raise_brow 0.39 → 0.41, combination 0.38 → 0.47, smile's crosstalk 0.03 → 0.18, anger
+    # 0.88 → 0.61.  Plain windows meet more of the goals; edge-aware ones follow a small patch
+    # (anger's inner brows) better.  Edge-aware windows on every level: raise_brow 0.92 (one pass).
+    flow_options: dict = field(default_factory=lambda: {"edge": None})
     pad: float = 0.15                   # face box padding for the flow roi (fraction of its size)
     correlation_area: float = 16.0      # px² over which flow errors are correlated (Λm inflation)
     min_support: float = 1.0            # pixel-equivalents for a vertex to be measured
