@@ -45,7 +45,6 @@ class ImageMapping:
     coarse_weights : (n, 80) — smooth spread of region motions onto the vertices (rows sum to 1).
     vertex_px : (n, 2) — projected vertex positions (px) in the placement frame.
     support : (n,) — Σ barycentric weight of each vertex (pixel-equivalents that see it).
-    pixel_triangle : (p,) — the triangle each pixel lies in (``triangles`` holds their vertices).
     box : (x0, y0, x1, y1) — the face's bounding box in the placement frame (not padded).
     """
 
@@ -61,8 +60,6 @@ class ImageMapping:
     correlation_area: float = 16.0
     prior_pixels: float = 0.5
     sweeps: int = 3
-    pixel_triangle: np.ndarray | None = None   # (p,) triangle index of each face pixel
-    triangles: np.ndarray | None = None        # (t, 3) vertex indices (the model's)
 
     @property
     def n_vertices(self) -> int:
@@ -116,9 +113,7 @@ class ImageMapping:
                             vertex_px=self.vertex_px, support=self.support,
                             region_pixels=region_pixels, box=self.box, image_size=self.image_size,
                             correlation_area=self.correlation_area / s2,
-                            prior_pixels=self.prior_pixels / s2, sweeps=self.sweeps,
-                            pixel_triangle=None if self.pixel_triangle is None else self.pixel_triangle[sel],
-                            triangles=self.triangles)
+                            prior_pixels=self.prior_pixels / s2, sweeps=self.sweeps)
 
 
 def rasterize(vertex_px: np.ndarray, triangles: np.ndarray, depth: np.ndarray, image_size,
@@ -217,8 +212,7 @@ def build_mapping(model, placement, *, correlation_area: float = 16.0,
            int(pixels[:, 1].max()) + 1)
     return ImageMapping(pixels=pixels, B=B, R=R, coarse_weights=cw, vertex_px=vpx, support=support,
                         region_pixels=region_pixels, box=box, image_size=(w, h),
-                        correlation_area=float(correlation_area), prior_pixels=float(prior_pixels),
-                        pixel_triangle=tri_of, triangles=tri)
+                        correlation_area=float(correlation_area), prior_pixels=float(prior_pixels))
 
 
 def information(cov: np.ndarray) -> np.ndarray:
