@@ -86,7 +86,7 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
         items=[("accurate", "Accurate", "Two analysis-by-synthesis passes a frame; faces analysed "
                 "at up to 320 px"),
                ("fast", "Fast", "One pass a frame; faces analysed at up to 200 px "
-                "(about three times faster, less precise on fast or small motions)")],
+                "(about 2.5 times faster, less precise on fast or small motions)")],
         description="Speed against precision of Analyze (the shell's $FACSPLUS_QUALITY)")
 
     def draw(self, context):
