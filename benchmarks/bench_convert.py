@@ -2,18 +2,18 @@
 
 A 640×360 clip of at least 470 frames is made by playing the real clip (../shared/data) forwards and
 backwards; the whole command (start-up, decode, flow in the face box, estimation, keyframes, save)
-runs in a fresh process with 1 and with 2 threads.  Reported: frames/s, peak memory, time by stage
+runs in a fresh process with 1 and with 2 threads, for each quality preset, ``--repeats`` times in
+interleaved rounds (the median run is reported).  Reported: frames/s, peak memory, time by stage
 (from the JSON timings) and, measured in the same run on the same frames, OpenCV DIS medium alone
 on the full frames, as a ratio.
 
-    .venv/bin/python benchmarks/bench_convert.py [--frames 480]
+    .venv/bin/python benchmarks/bench_convert.py [--frames 480] [--repeats 3]
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -75,13 +75,17 @@ def run_convert(video: Path, landmarks: Path, out_dir: Path, threads: int, quali
            "--landmarks", str(landmarks), "--out", f"{stem}.blend", "--csv", f"{stem}.csv",
            "--json", f"{stem}.json", "--quiet"]
     subprocess.run(cmd[:4] + ["--end", "3"] + cmd[4:], env=env, check=True)  # warm the model cache
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise SystemExit(f"convert failed ({proc.returncode}): {proc.stderr.strip()}")
-    peak_kb = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before)
+    with tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        # wait4: this run's own peak RSS (RUSAGE_CHILDREN would be the largest child so far).
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            err.seek(0)
+            raise SystemExit(f"convert failed ({proc.returncode}): {err.read().decode().strip()}")
+    peak_kb = usage.ru_maxrss
     meta = json.loads(Path(f"{stem}.json").read_text())
     # The real clip's smile (frames 22-67 against the neutral 0-14, issue 6's check) in this run.
     from solver.outputs import read_csv
@@ -96,32 +100,47 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=480)
     ap.add_argument("--no-write", action="store_true", help="print the table only")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="interleaved runs of each configuration; the median run is reported")
     args = ap.parse_args(argv)
+    configs = [(q, t) for t in (1, 2) for q in ("accurate", "fast")]
     with tempfile.TemporaryDirectory(prefix="facsplus_bench_") as tmp:
         tmp = Path(tmp)
         video = tmp / "long.mp4"
         n = make_long_clip(video, args.frames)
         landmarks = SHARED / "single_face.landmarks.json"
-        rows = []
-        for threads in (1, 2):
-            dis = dis_medium_seconds(video, threads)
-            for quality in ("accurate", "fast"):
+        runs = {c: [] for c in configs}
+        dis = {t: [] for t in (1, 2)}
+        # Rounds over every configuration, so a slow spell of the shared machine hits all of them.
+        for _ in range(max(1, args.repeats)):
+            for t in (1, 2):
+                dis[t].append(dis_medium_seconds(video, t))
+            for quality, threads in configs:
                 r = run_convert(video, landmarks, tmp, threads, quality)
-                rows.append((quality, threads, r, dis))
+                runs[(quality, threads)].append(r)
                 print(f"{quality} {threads} threads: {r['frames'] / r['wall']:.1f} frames/s", flush=True)
+        rows = []
+        for quality, threads in configs:
+            rs = sorted(runs[(quality, threads)], key=lambda r: r["wall"])
+            r = rs[len(rs) // 2]
+            r["fps_range"] = (rs[-1]["frames"] / rs[-1]["wall"], rs[0]["frames"] / rs[0]["wall"])
+            rows.append((quality, threads, r, float(np.median(dis[threads]))))
     lines = [f"### End to end: `./facsplus convert` on a 640×360 clip of {n} frames "
              "(the real clip played forwards and backwards)", "", machine_line(), "",
-             "| quality | threads | frames/s (wall, whole command) | peak RSS MB | decode s | flow s | estimation s "
+             "| quality | threads | frames/s (wall, whole command; median, range) | peak RSS MB | decode s | flow s | estimation s "
              "| keyframes s | save s | total in-process s | tracking ms/frame (synthesis + flow / rest) "
              "| DIS medium alone s (same frames) | convert / DIS | smile: zygomatic 22–67 / 0–14 |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for quality, threads, r, dis in rows:
         t = r["timings"]
-        lines.append(f"| {quality} | {threads} | {r['frames'] / r['wall']:.1f} | {r['peak_mb']:.0f} | {t['decode']:.2f} "
+        lo, hi = r["fps_range"]
+        lines.append(f"| {quality} | {threads} | {r['frames'] / r['wall']:.1f} ({lo:.1f}–{hi:.1f}) | {r['peak_mb']:.0f} | {t['decode']:.2f} "
                      f"| {t['flow']:.2f} | {t['estimation']:.2f} | {t['keyframes']:.2f} | {t['save']:.2f} "
                      f"| {t['total']:.2f} | {1000 * t['flow'] / r['frames']:.1f} / {1000 * t['estimation'] / r['frames']:.1f} "
                      f"| {dis:.2f} | {r['wall'] / dis:.2f} | {r['smile_ratio']:.0f}× |")
-    lines += ["", "Wall time includes process start-up, `import bpy`, the cached model load, placement "
+    lines += ["", f"Each configuration ran {max(1, args.repeats)} times, interleaved round by round; the "
+              "row is the median run (its stage times), the range the slowest and fastest. "
+              "Wall time includes process start-up, `import bpy`, the cached model load, placement "
               "and writing .blend, CSV and JSON. *flow s* counts each analysis-by-synthesis pass's "
               "synthesis warp and flow in the face box; *estimation s* the rest of the tracker "
               "(𝓜, robust pose, Kalman/IRLS correction, LQR, outputs). Goal: ≥ 60 frames/s end to end.",
