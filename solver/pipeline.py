@@ -169,12 +169,13 @@ def auto_landmarks(video: VideoInfo, frame: int) -> LandmarkSet:
 
 
 def _decoder(path: str, start: int, end: int | None, out: queue.Queue, stop: threading.Event,
-             timing: dict) -> None:
+             timing: dict, prepare: Callable[[np.ndarray], np.ndarray] = lambda gray: gray) -> None:
+    """Decode, convert to grey and ``prepare`` (the working-scale resize) off the tracking thread."""
     try:
         t0 = time.perf_counter()
         for item in read_frames(path, start, end):
             index, ts, bgr = item
-            gray = to_gray(bgr)
+            gray = prepare(to_gray(bgr))
             timing["decode"] += time.perf_counter() - t0
             while not stop.is_set():
                 try:
@@ -254,7 +255,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
     frames_q: queue.Queue = queue.Queue(maxsize=8)
     stop = threading.Event()
     decoder = threading.Thread(target=_decoder, name="facsplus-decode", daemon=True,
-                               args=(video.path, first, end, frames_q, stop, timings))
+                               args=(video.path, first, end, frames_q, stop, timings, working.frame))
     decoder.start()
     tracker = None
     row = 0
@@ -275,11 +276,10 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
             index, ts, gray = item
             t0 = time.perf_counter()
             if tracker is None:
-                tracker = FaceTracker(model, physics, working.placement, working.frame(gray), video.fps,
-                                      **options)
+                tracker = FaceTracker(model, physics, working.placement, gray, video.fps, **options)
                 result = None
             else:
-                result = working.result(tracker.step(working.frame(gray)))
+                result = working.result(tracker.step(gray))
             step_time = time.perf_counter() - t0
             flow_time = getattr(tracker, "last_flow_seconds", 0.0) if result is not None else 0.0
             timings["flow"] += flow_time
