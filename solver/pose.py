@@ -72,34 +72,41 @@ def rot_img(roll_deg: float) -> np.ndarray:
 
 
 def _as_info(info, n: int) -> np.ndarray:
-    """Per-point 2×2 information matrices from None / (n,) scalars / (n,3) (a,b,c) / (n,2,2)."""
+    """Per-point information ``(a, b, c)`` of ``[[a, b], [b, c]]`` (n, 3) from None / (n,) scalars /
+    (n, 3) / (n, 2, 2) (whose symmetric part is taken: the quadratic form's own)."""
     if info is None:
-        return np.broadcast_to(np.eye(2), (n, 2, 2)).copy()
+        return np.tile([1.0, 0.0, 1.0], (n, 1))
     info = np.asarray(info, dtype=np.float64)
     if info.shape == (n,):
-        return info[:, None, None] * np.eye(2)
+        return np.stack([info, np.zeros(n), info], 1)
     if info.shape == (n, 3):
-        W = np.empty((n, 2, 2))
-        W[:, 0, 0], W[:, 0, 1], W[:, 1, 0], W[:, 1, 1] = info[:, 0], info[:, 1], info[:, 1], info[:, 2]
-        return W
-    if info.shape == (n, 2, 2):
         return info.copy()
+    if info.shape == (n, 2, 2):
+        return np.stack([info[:, 0, 0], 0.5 * (info[:, 0, 1] + info[:, 1, 0]), info[:, 1, 1]], 1)
     raise PoseError(f"information weights must be (n,), (n,3) or (n,2,2) for n={n}, got {info.shape}")
 
 
 def _wls(src_c: np.ndarray, dst_c: np.ndarray, W: np.ndarray) -> np.ndarray:
-    """One weighted least-squares solve for (tx, ty, α, β) with 2×2 weights per point."""
+    """One weighted least-squares solve for (tx, ty, α, β) with 2×2 weights per point.
+
+    ``W`` is (n, 3): ``(a, b, c)`` of the symmetric ``[[a, b], [b, c]]``.  Each point's Jacobian
+    rows are ``r₀ = (1, 0, x, y)`` and ``r₁ = (0, 1, y, −x)``, so the normal matrix
+    ``Σ JᵀWJ = R₀ᵀ(aR₀ + bR₁) + R₁ᵀ(bR₀ + cR₁)`` is four small products (no (n, 2, 4) tensors).
+    """
     x, y = src_c[:, 0], src_c[:, 1]
     n = len(x)
-    J = np.zeros((n, 2, 4))
-    J[:, 0, 0] = 1.0
-    J[:, 1, 1] = 1.0
-    J[:, 0, 2], J[:, 0, 3] = x, y
-    J[:, 1, 2], J[:, 1, 3] = y, -x
-    JtW = np.einsum("nki,nkl->nil", J, W)
-    N = np.einsum("nil,nlj->ij", JtW, J)
-    b = np.einsum("nil,nl->i", JtW, dst_c)
-    return np.linalg.solve(N + 1e-12 * np.trace(N) * np.eye(4), b)
+    a, b, c = W[:, 0:1], W[:, 1:2], W[:, 2:3]
+    R0 = np.zeros((n, 4))
+    R1 = np.zeros((n, 4))
+    R0[:, 0] = 1.0
+    R1[:, 1] = 1.0
+    R0[:, 2], R0[:, 3] = x, y
+    R1[:, 2], R1[:, 3] = y, -x
+    A0 = a * R0 + b * R1          # rows of W J (first and second components)
+    A1 = b * R0 + c * R1
+    N = R0.T @ A0 + R1.T @ A1
+    rhs = A0.T @ dst_c[:, 0] + A1.T @ dst_c[:, 1]
+    return np.linalg.solve(N + 1e-12 * np.trace(N) * np.eye(4), rhs)
 
 
 def _params_to_pose(p: np.ndarray, center) -> Pose:
@@ -160,8 +167,8 @@ def fit_similarity(src: np.ndarray, dst: np.ndarray, center=None, info=None, *, 
     if src.ndim != 2 or src.shape[1] != 2 or src.shape != dst.shape:
         raise PoseError(f"src and dst must both be (n, 2), got {src.shape} and {dst.shape}")
     W0 = _as_info(info, len(src))
-    good = np.isfinite(src).all(1) & np.isfinite(dst).all(1) & np.isfinite(W0).all((1, 2))
-    good &= np.einsum("nii->n", W0) > 0
+    good = np.isfinite(src).all(1) & np.isfinite(dst).all(1) & np.isfinite(W0).all(1)
+    good &= W0[:, 0] + W0[:, 2] > 0
     if good.sum() < 2:
         raise PoseError(f"a similarity needs at least 2 points with information, got {int(good.sum())}")
     c = src[good].mean(0) if center is None else np.asarray(center, dtype=np.float64)
@@ -174,12 +181,13 @@ def fit_similarity(src: np.ndarray, dst: np.ndarray, center=None, info=None, *, 
         if inl.sum() >= 2:
             rw = inl.astype(np.float64)
             gate = 3.0 * ransac_thresh_px
-    p = _wls(sc, dc, W * rw[:, None, None])
+    p = _wls(sc, dc, W * rw[:, None])
     for _ in range(iterations):
         a, b = p[2], p[3]
         pred = p[:2] + np.stack([a * sc[:, 0] + b * sc[:, 1], -b * sc[:, 0] + a * sc[:, 1]], 1)
         r = dc - pred
-        m = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", r, W, r), 0.0))
+        rx, ry = r[:, 0], r[:, 1]
+        m = np.sqrt(np.maximum(W[:, 0] * rx * rx + 2.0 * W[:, 1] * rx * ry + W[:, 2] * ry * ry, 0.0))
         # Scale the Mahalanobis residual by a robust spread (MAD) so the Huber knee adapts to flow
         # covariances that are mis-calibrated by a constant factor.
         keep = np.ones(len(m), bool) if gate is None else np.hypot(r[:, 0], r[:, 1]) < gate
@@ -190,10 +198,10 @@ def fit_similarity(src: np.ndarray, dst: np.ndarray, center=None, info=None, *, 
         # Huber weights; after a RANSAC seed, points beyond the pixel gate are rejected outright
         # (Huber alone never fully discards a gross outlier).
         new = np.where(z <= huber, 1.0, huber / np.maximum(z, 1e-12)) * keep
-        if np.allclose(new, rw, atol=1e-4):
+        if np.all(np.abs(new - rw) <= 1e-4 + 1e-5 * np.abs(rw)):     # np.allclose, without its overhead
             break
         rw = new
-        p = _wls(sc, dc, W * rw[:, None, None])
+        p = _wls(sc, dc, W * rw[:, None])
     weights = np.zeros(len(src))
     weights[good] = rw
     return _params_to_pose(p, c), weights
