@@ -179,6 +179,16 @@ def mirror_actuator(actuator_id: str) -> str:
     return actuator_id
 
 
+#: Bilateral actuators that are parts of one anatomical muscle (the frontalis' medial and lateral
+#: bellies, the orbicularis oculi's orbital and palpebral parts, the orbicularis oris' upper and
+#: lower halves), e.g. for a prior shared by a muscle's parts (``EstimatorOptions.sparsity_groups``).
+MUSCLE_PARTS: tuple[tuple[str, ...], ...] = (
+    ("frontalis_medial", "frontalis_lateral"),
+    ("orbicularis_oculi_orbital", "orbicularis_oculi_palpebral"),
+    ("orbicularis_oris_upper", "orbicularis_oris_lower"),
+)
+
+
 def group_matrix() -> np.ndarray:
     """(7, 36) averaging matrix: row g-1 is the mean over the members of group g (Fig. 6-6)."""
     G = np.zeros((len(GROUP_NAMES), N_ACTUATORS))

@@ -238,6 +238,13 @@ class EstimatorOptions:
     # w_i: "response" = ‖visible static response of muscle i‖ (a threshold on the motion it
     # explains); "actuation" = uniform (an exponential prior on a_i itself).
     sparsity_weighting: str = "response"
+    # Parts of one anatomical muscle (names without the side suffix; each side its own muscle) that
+    # share part of their prior: the log prior becomes the mixture
+    # (1 − s) Σ_i log(a_i + ε) + s Σ_i log(A_m(i) + ε), A_m the total actuation of part i's muscle,
+    # so a part of an already active muscle needs less evidence to be recruited (ModalEstimator.
+    # feedforward, "Parts of one muscle").  () = every actuator its own prior; s = share.
+    sparsity_groups: tuple = ()
+    sparsity_group_share: float = 0.5
 
 
 def box_least_squares(N: np.ndarray, b: np.ndarray, lo: float, hi: float, x0=None,
@@ -353,6 +360,19 @@ class ModalEstimator:
             raise EstimationError(f"sparsity_weighting must be 'response' or 'actuation', got "
                                   f"{o.sparsity_weighting!r}")
         self._sparsity_w = nrm if o.sparsity_weighting == "response" else np.full(len(nrm), nrm.mean())
+        # A_m of the group prior: each actuator's muscle total (itself when not in a group).
+        from .actuators import ACTUATOR_INDEX
+        G = np.eye(N_ACTUATORS)
+        for parts in o.sparsity_groups:
+            for side in ("_l", "_r"):
+                try:
+                    idx = [ACTUATOR_INDEX[f"{name}{side}"] for name in parts]
+                except KeyError as e:
+                    raise EstimationError(f"sparsity_groups: no actuator {e.args[0]!r}") from None
+                G[np.ix_(idx, idx)] = 1.0
+        if not 0.0 <= o.sparsity_group_share <= 1.0:
+            raise EstimationError(f"sparsity_group_share must be in [0, 1], got {o.sparsity_group_share!r}")
+        self._muscle_total = G if o.sparsity_groups else None
         # Exact (pseudo-inverse, not ridged) projection onto the muscles' static span, for the
         # noise level σ̂ of what no actuation explains.
         ev, V = np.linalg.eigh(0.5 * (N0 + N0.T))
@@ -412,6 +432,24 @@ class ModalEstimator:
           (``sparsity_weighting="actuation"``) measured worse at the same z = 20: it favours
           large-response muscles (anger's palpebral read as orbital orbicularis, same-model
           landmark RMS 0.45 → 0.57 px; the combination's small depressor labii lost, r −0.18).
+        * **Parts of one muscle** (``sparsity_groups``; the ``accurate`` preset groups the parts
+          of the frontalis, the orbicularis oculi and the orbicularis oris, ``MUSCLE_PARTS``).
+          The orbicularis oculi's orbital part (AU6) and palpebral part (AU7) are one sphincter; their visible static responses are nearly collinear (cosine 0.944:
+          the palpebral's lid motion is a tighter version of the orbital's ring), so with a prior
+          per part the estimator picks one of them all or nothing, on the few per cent of motion
+          at the lids where the flow is least reliable — and the log prior then keeps the choice
+          (its MM weights follow the previous frame).  Round trip, finest flow window σ 5 px:
+          anger's palpebral is found (perturbed landmark RMS 0.66 → 0.54 px against σ 7 px) but
+          the combination's right orbital (true 0.24) is read as palpebral 0.55 (0.36 → 0.49 px;
+          on two of three noise/head-motion seeds).  Sharing half of each part's prior with its
+          muscle's total, ``(1 − s) log(a_i + ε) + s log(A_m + ε)`` with s = ½, lets the active
+          muscle's other part take what the data give it (combination 0.49 → 0.38 px; 0.36 with
+          σ 7 px and a prior per part) without freeing it entirely: with s = 1 the split between
+          the two parts is left to the flow alone and drifts (smile_left's palpebral rises to
+          0.44 while the orbital relaxes, vertex RMS 0.25 → 0.29 px); s = ¾: 0.27 px.  Grouping
+          the orbicularis oculi alone or all three multi-part muscles measured the same (mean
+          landmark RMS 0.262 / 0.261 px).  (A prior per part but a fresh MM start every frame —
+          no memory of the previous choice — does not help: combination 0.45 px.)
         * **Consequences.**  The estimator is scale-equivariant (σ̂ and the data scale together);
           an estimate that is *exactly* a static response has σ̂ = 0, so the prior vanishes and
           ``a*`` is recovered exactly (the acceptance test of Figure 5-11's loop (c)).
@@ -431,7 +469,12 @@ class ModalEstimator:
             lam = self.o.sparsity * float(np.sqrt(max(r @ self.Wd @ r, 0.0) / self.n_visible))
         if lam > 0:
             eps = self.o.sparsity_eps
-            b = b - lam * self._sparsity_w * (eps / (np.maximum(a_prev, 0.0) + eps))
+            ap = np.maximum(a_prev, 0.0)
+            mm = eps / (ap + eps)                        # MM weights of Σ log(a_i + ε)
+            if self._muscle_total is not None:           # ... mixed with those of Σ log(A_m + ε)
+                share = self.o.sparsity_group_share
+                mm = (1.0 - share) * mm + share * (eps / (self._muscle_total @ ap + eps))
+            b = b - lam * self._sparsity_w * mm
         a = box_least_squares(self.N, b, lo, hi, x0=warm)
         self._ff_state = [a, a]
         return a
@@ -650,7 +693,7 @@ class TrackerOptions:
     feedforward_on: str = "measured"    # "measured" vertices or "all" vertices for a_ff's fit
     iterations: int = 2                 # at most this many analysis-by-synthesis passes per frame
     iteration_tol_px: float = 0.1       # ... stopping when a pass moves the estimate less (RMS px)
-    estimator: EstimatorOptions = field(default_factory=EstimatorOptions)
+    estimator: EstimatorOptions = field(default_factory=EstimatorOptions)   # (or a dict of its fields)
 
 
 class FaceTracker:
@@ -679,6 +722,11 @@ class FaceTracker:
             if not hasattr(opts, key):
                 raise EstimationError(f"unknown FaceTracker option {key!r}")
             setattr(opts, key, value)
+        if isinstance(opts.estimator, dict):       # e.g. a quality preset's {"sparsity_groups": ...}
+            try:
+                opts.estimator = EstimatorOptions(**opts.estimator)
+            except TypeError as e:
+                raise EstimationError(f"estimator options: {e}") from None
         self.o = opts
         if not (np.isfinite(fps) and fps > 0):
             raise EstimationError(f"fps must be a positive number, got {fps!r}")

@@ -187,3 +187,36 @@ def test_sparsity_prior_is_scale_equivariant_and_vanishes_on_exact_static_respon
     a_star = rng.uniform(0.0, 1.2, 36)
     est.reset()
     assert np.allclose(est.feedforward(model.S @ a_star), a_star, atol=0.02 * a_star.max())
+
+
+def test_parts_of_one_muscle_share_their_prior(model):
+    """``sparsity_groups``: a part of an active muscle is recruited on less evidence; share 0 is the
+    per-part prior; exact static responses are still recovered exactly; bad names are errors."""
+    from solver.actuators import ACTUATOR_INDEX, MUSCLE_PARTS
+    rng = np.random.default_rng(14)
+    orb, pal = ACTUATOR_INDEX["orbicularis_oculi_orbital_l"], ACTUATOR_INDEX["orbicularis_oculi_palpebral_l"]
+    a_true = np.zeros(36)
+    a_true[[orb, pal]] = [0.6, 0.05]
+    q_true = model.S @ a_true
+    per_part = ModalEstimator(model, 1 / 30)
+    shared = ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity_groups=MUSCLE_PARTS))
+    none = ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity_groups=MUSCLE_PARTS,
+                                                                 sparsity_group_share=0.0))
+    d = rng.normal(size=model.k)
+    q = q_true + d * 0.05 * np.sqrt((q_true @ shared.Wd @ q_true) / (d @ shared.Wd @ d))
+    for est in (per_part, shared, none):
+        for _ in range(5):
+            a = est.feedforward(q)
+        est.a_ff = a
+    assert np.allclose(none.a_ff, per_part.a_ff)
+    # (measured: palpebral 0.038 with a prior per part, 0.047 shared; truth 0.05)
+    assert shared.a_ff[pal] > per_part.a_ff[pal] + 0.005, (shared.a_ff[pal], per_part.a_ff[pal])
+    assert abs(shared.a_ff[pal] - 0.05) < abs(per_part.a_ff[pal] - 0.05)
+    a_star = rng.uniform(0.0, 1.2, 36)
+    shared.reset()
+    assert np.allclose(shared.feedforward(model.S @ a_star), a_star, atol=0.02 * a_star.max())
+    with pytest.raises(EstimationError, match="no actuator"):
+        ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity_groups=(("frontalis", "x"),)))
+    with pytest.raises(EstimationError, match="share"):
+        ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity_groups=MUSCLE_PARTS,
+                                                               sparsity_group_share=1.5))
