@@ -29,6 +29,14 @@ from solver.roundtrip import (ASTRONAUT_LANDMARKS, ASTRONAUT_SIZE, CASES, analys
 FPS = 30.0
 
 
+def _fmt_option(v) -> str:
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}: {_fmt_option(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (tuple, list)):
+        return "(" + ", ".join(_fmt_option(x) for x in v) + ")"
+    return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+
 def _fmt_groups(d: dict) -> str:
     return " ".join(f"{g}:{v:.2f}" for g, v in sorted(d.items())) or "–"
 
@@ -48,7 +56,10 @@ def main(argv=None) -> int:
     from solver.pipeline import quality_preset
     quality, preset = quality_preset(args.quality)
     cases = [c for c in args.cases.split(",") if c]
-    est_opts = EstimatorOptions() if args.sparsity is None else EstimatorOptions(sparsity=args.sparsity)
+    est_kw = dict(preset.pop("estimator", None) or {})       # the preset's estimator options ...
+    if args.sparsity is not None:                             # ... with --sparsity on top
+        est_kw["sparsity"] = args.sparsity
+    est_opts = EstimatorOptions(**est_kw)
     t0 = time.perf_counter()
     model = generic_face()
     physics = face_physics(model)
@@ -94,7 +105,10 @@ def main(argv=None) -> int:
         f"per-region thickness changed by up to ±{args.stiffness:.0%}, full dynamic response "
         "(`physics.simulate`), dense Clough–Tocher warp with `cv2.remap`, head motion (≤ 3 px, ≤ 4°, ±4%), "
         "noise σ = 2, mp4v encode/decode.  *same model* = the analysing face generated the clip.  "
-        f"Analysis preset `{quality}` ({', '.join(f'{k}={v:g}' for k, v in preset.items())}; "
+        f"Analysis preset `{quality}` ({', '.join(f'{k}={_fmt_option(v)}' for k, v in preset.items())}"
+        + ("" if not est_opts.sparsity_groups else
+           f", parts of one muscle share {est_opts.sparsity_group_share:g} of their sparsity prior: "
+           + ", ".join("/".join(g) for g in est_opts.sparsity_groups)) + "; "
         "`solver.pipeline.QUALITY_PRESETS`).  "
         f"Feed-forward sparsity prior z = {est_opts.sparsity:g} (`EstimatorOptions.sparsity`, "
         f"{est_opts.sparsity_weighting} weighting; 0 = plain bounded least squares).",

@@ -6,6 +6,7 @@ the previous one, so memory stays constant in the number of frames apart from th
 """
 from __future__ import annotations
 
+import copy
 import os
 import queue
 import threading
@@ -16,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from . import MODEL_VERSION
-from .actuators import ACTUATOR_IDS, LANDMARK_NAMES, N_ACTUATORS
+from .actuators import ACTUATOR_IDS, LANDMARK_NAMES, MUSCLE_PARTS, N_ACTUATORS
 from .landmarks import LandmarkSet, parse_landmarks
 from .video import VideoError, VideoInfo, probe_video, read_frames, to_gray
 
@@ -31,8 +32,22 @@ class QualityError(ValueError):
 #: and resolution for speed (figures in BENCHMARKS.md, "End to end" and "Round trip").  Below
 #: ~170 px a raised brow is lost in one pass (round trip raise_brow 0.5 px at 175-185 px, 0.8-1.0
 #: px at 140-168 px), hence 200.
+#: ``accurate`` also narrows the finest flow level's window (σ 5 px instead of 7: the window sums
+#: of the strided finest level then span 3 instead of 5 solution-grid pixels, effective σ ≈ 4.6
+#: instead of 8 px) and lets the parts of one muscle share half of their sparsity prior
+#: (``EstimatorOptions.sparsity_groups``): the narrower window resolves the lids' and inner brows'
+#: motion (round trip anger 0.66 → 0.54 px perturbed, 0.45 → 0.32 px same model), and the shared
+#: prior keeps the orbicularis oculi's two nearly collinear parts from flipping (combination 0.36 →
+#: 0.49 px with the window alone, 0.38 with both; mean landmark RMS 0.283 → 0.261 px, vertices
+#: 0.301 → 0.277 px; smile_left's vertices 0.253 → 0.249 px meet their 0.25 px goal, none lost; on
+#: two other noise/head-motion seeds 0.277 → 0.258 and 0.289 → 0.256 px; figures in
+#: ``ModalEstimator.feedforward``).  Not in ``fast``: with one pass either change costs a goal
+#: (narrow window: smile's cheek & chin crosstalk 0.03 → 0.17; the orbicularis oculi's shared
+#: prior alone: eyes & brows r 0.94 → 0.89 on four rows).
 QUALITY_PRESETS = {
-    "accurate": {"iterations": 2, "max_face_px": 320.0},
+    "accurate": {"iterations": 2, "max_face_px": 320.0,
+                 "flow_options": {"edge": None, "sigma": (5.0, 7.0)},
+                 "estimator": {"sparsity_groups": MUSCLE_PARTS, "sparsity_group_share": 0.5}},
     "fast": {"iterations": 1, "max_face_px": 200.0},
 }
 DEFAULT_QUALITY = "accurate"
@@ -44,7 +59,7 @@ def quality_preset(name: str | None = None) -> tuple[str, dict]:
     if name not in QUALITY_PRESETS:
         raise QualityError(f"unknown quality {name!r} (FACSPLUS_QUALITY): use "
                            + " or ".join(QUALITY_PRESETS))
-    return name, dict(QUALITY_PRESETS[name])
+    return name, copy.deepcopy(QUALITY_PRESETS[name])      # (nested option dicts: not shared)
 
 
 class ConversionCancelled(Exception):
