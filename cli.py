@@ -40,8 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("convert", help="analyse videos and write .blend/CSV/JSON/result files",
                        description="Analyse each VIDEO: place the face (landmarks or automatic), "
                        "track it, recover the 36 muscle actuations, write the outputs.",
-                       epilog="Environment: FACSPLUS_QUALITY=accurate (default: two analysis passes "
-                       "a frame) or fast (one pass, faces analysed at up to 200 px); "
+                       epilog="Environment: FACSPLUS_QUALITY=fast (default: one analysis pass a "
+                       "frame, faces analysed at up to 200 px) or accurate (two passes, up to 320 px, "
+                       "about 2.7x slower); "
                        "FACSPLUS_THREADS (OpenCV threads outside the tracking loop); FACSPLUS_CACHE_DIR (model cache).")
     c.add_argument("videos", nargs="+", metavar="VIDEO")
     c.add_argument("--landmarks", metavar="FILE", help="landmark JSON (default with several "
@@ -55,12 +56,16 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--end", type=int, metavar="M", help="last frame, inclusive (default: last)")
     c.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
-    t = sub.add_parser("train", help="build an expression database from labelled takes")
+    t = sub.add_parser("train", help="build an expression database from labelled takes",
+                       epilog="Videos are converted with FACSPLUS_QUALITY (default here: accurate); "
+                       "the database records the preset and 'recognize' converts with it.")
     t.add_argument("list_csv", metavar="LIST.csv", help="columns video,landmarks,label,subject")
     t.add_argument("-o", "--output", required=True, metavar="DB.json")
     t.add_argument("--temporal", action="store_true", help="add the temporal profile to the feature")
 
-    r = sub.add_parser("recognize", help="find expression events and rank the classes")
+    r = sub.add_parser("recognize", help="find expression events and rank the classes",
+                       epilog="A video is converted with the analysis preset the database was "
+                       "built with (the shipped one: accurate).")
     r.add_argument("input", metavar="VIDEO|RESULT.npz")
     r.add_argument("--landmarks", metavar="FILE")
     r.add_argument("--db", metavar="DB.json", help="default: the database shipped with FACS+")
@@ -256,14 +261,14 @@ def _analysis(args) -> int:
     return report.report_command(args.result, args.output)
 
 
-def _convert_for_analysis(video, landmarks=None):
+def _convert_for_analysis(video, landmarks=None, quality=None):
     from .solver import landmarks as lm_io
     from .solver import pipeline
     from .solver.video import probe_video
 
     info = probe_video(video)
     lm = lm_io.load_landmarks(landmarks, info.image_size) if landmarks else None
-    return pipeline.run_conversion(video, lm, video=info)
+    return pipeline.run_conversion(video, lm, video=info, quality=quality)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT))
 from benchmarks._report import machine_line, write_section  # noqa: E402
+from solver.pipeline import DEFAULT_QUALITY  # noqa: E402
 from solver.video import probe_video, read_frames  # noqa: E402
 
 
@@ -103,7 +104,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3,
                     help="interleaved runs of each configuration; the median run is reported")
     args = ap.parse_args(argv)
-    configs = [(q, t) for t in (1, 2) for q in ("accurate", "fast")]
+    configs = [(q, t) for t in (1, 2) for q in ("fast", "accurate")]
     with tempfile.TemporaryDirectory(prefix="facsplus_bench_") as tmp:
         tmp = Path(tmp)
         video = tmp / "long.mp4"
@@ -134,7 +135,8 @@ def main(argv=None) -> int:
     for quality, threads, r, dis in rows:
         t = r["timings"]
         lo, hi = r["fps_range"]
-        lines.append(f"| {quality} | {threads} | {r['frames'] / r['wall']:.1f} ({lo:.1f}–{hi:.1f}) | {r['peak_mb']:.0f} | {t['decode']:.2f} "
+        label = f"{quality} (default)" if quality == DEFAULT_QUALITY else quality
+        lines.append(f"| {label} | {threads} | {r['frames'] / r['wall']:.1f} ({lo:.1f}–{hi:.1f}) | {r['peak_mb']:.0f} | {t['decode']:.2f} "
                      f"| {t['flow']:.2f} | {t['estimation']:.2f} | {t['keyframes']:.2f} | {t['save']:.2f} "
                      f"| {t['total']:.2f} | {1000 * t['flow'] / r['frames']:.1f} / {1000 * t['estimation'] / r['frames']:.1f} "
                      f"| {dis:.2f} | {r['wall'] / dis:.2f} | {r['smile_ratio']:.0f}× |")
@@ -145,11 +147,11 @@ def main(argv=None) -> int:
               "synthesis warp and flow in the face box; *estimation s* the rest of the tracker "
               "(𝓜, robust pose, Kalman/IRLS correction, LQR, outputs). Goal: ≥ 60 frames/s end to end.",
               "",
-              "*quality* is `$FACSPLUS_QUALITY` (`solver.pipeline.QUALITY_PRESETS`): `accurate` (the "
-              "default) runs two analysis-by-synthesis passes a frame at full resolution (this clip's "
-              "face is 259 px tall, under its 320 px cap); `fast` one pass with the face analysed at "
-              "200 px (frames downscaled ×0.77).  The last column is issue 6's real-footage check "
-              "(≥ 5× required).",
+              "*quality* is `$FACSPLUS_QUALITY` (`solver.pipeline.QUALITY_PRESETS`): `fast` (the "
+              "default) runs one analysis-by-synthesis pass a frame with the face analysed at 200 px "
+              "(frames downscaled ×0.77 in the decoder thread, counted in *decode s*); `accurate` two "
+              "passes at full resolution (this clip's face is 259 px tall, under its 320 px cap).  "
+              "The last column is issue 6's real-footage check (≥ 5× required).",
               "", f"Load average when the runs ended: {os.getloadavg()[0]:.1f} (shared machine)."]
     md = "\n".join(lines)
     print(md)

@@ -49,8 +49,10 @@ def default_cache_dir() -> str:
 
 
 def apply_preferences(prefs=None) -> None:
-    """Point the solver's cache at the chosen folder and set the worker threads."""
-    from ..solver import cache
+    """Point the solver's cache at the chosen folder; hand the worker threads and the analysis
+    quality to the pipeline as its defaults (``$FACSPLUS_THREADS`` / ``$FACSPLUS_QUALITY``, when
+    set in the environment, still win, as ``$FACSPLUS_CACHE_DIR`` does)."""
+    from ..solver import cache, pipeline
 
     if prefs is None:
         addon = bpy.context.preferences.addons.get(ADDON_ID)
@@ -61,8 +63,7 @@ def apply_preferences(prefs=None) -> None:
     except Exception:  # no user folder (e.g. a read-only install): fall back to ~/.cache
         cache.set_default_cache_dir(folder or None)
     if prefs is not None:
-        os.environ["FACSPLUS_THREADS"] = str(int(prefs.threads))
-        os.environ["FACSPLUS_QUALITY"] = prefs.quality
+        pipeline.set_preferences(quality=prefs.quality, threads=int(prefs.threads))
 
 
 def _update(self, context):
@@ -82,12 +83,12 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
         description="OpenCV threads outside the tracking loop (automatic placement); the loop "
                     "runs on one thread and the video decodes beside it")
     quality: bpy.props.EnumProperty(
-        name="Analysis Quality", default="accurate", update=_update,
-        items=[("accurate", "Accurate", "Two analysis-by-synthesis passes a frame; faces analysed "
-                "at up to 320 px"),
-               ("fast", "Fast", "One pass a frame; faces analysed at up to 200 px "
-                "(about 2.5 times faster, less precise on fast or small motions)")],
-        description="Speed against precision of Analyze (the shell's $FACSPLUS_QUALITY)")
+        name="Analysis Quality", default="fast", update=_update,
+        items=[("fast", "Fast", "One analysis-by-synthesis pass a frame; faces analysed at up to "
+                "200 px (over 60 frames/s on two cores)"),
+               ("accurate", "Accurate", "Two passes a frame; faces analysed at up to 320 px "
+                "(about 2.7 times slower, more precise on small or fast local motions)")],
+        description="Speed against precision of Analyze ($FACSPLUS_QUALITY overrides it)")
 
     def draw(self, context):
         col = self.layout.column()
@@ -97,8 +98,10 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
         if os.environ.get("FACSPLUS_CACHE_DIR"):
             col.label(text=f"Overridden by $FACSPLUS_CACHE_DIR = {os.environ['FACSPLUS_CACHE_DIR']}",
                       icon='ERROR')
-        col.prop(self, "threads")
-        col.prop(self, "quality")
+        for prop, var in (("threads", "FACSPLUS_THREADS"), ("quality", "FACSPLUS_QUALITY")):
+            col.prop(self, prop)
+            if os.environ.get(var):
+                col.label(text=f"Overridden by ${var} = {os.environ[var]}", icon='ERROR')
 
 
 CLASSES = (FACSPLUS_PG_settings, FACSPLUS_AP_preferences)
@@ -110,4 +113,7 @@ def register():
 
 
 def unregister():
+    from ..solver import pipeline
+
+    pipeline.clear_preferences()
     del bpy.types.Scene.facsplus

@@ -74,7 +74,7 @@ def pipeline_actuations(spec, workdir: Path, *, use_cache: bool = False):
     import numpy as np
     from solver.cache import atomic_save_npz
     from solver.landmarks import parse_landmarks
-    from solver.pipeline import run_conversion
+    from solver.pipeline import ANALYSIS_QUALITY, run_conversion
 
     h = hashlib.sha256(repr((spec.subject.name, spec.subject.shape, spec.label, spec.take,
                              spec.seed, spec.fps, RENDER_SIZE)).encode())
@@ -84,7 +84,7 @@ def pipeline_actuations(spec, workdir: Path, *, use_cache: bool = False):
             return z["timestamps"], z["actuations"]
     video = workdir / f"{spec.subject.name}_{spec.label}_{spec.take}.mp4"
     clip = ss.render_clip(spec, video, image_size=RENDER_SIZE)
-    res = run_conversion(str(video), parse_landmarks(clip.landmarks))
+    res = run_conversion(str(video), parse_landmarks(clip.landmarks), quality=ANALYSIS_QUALITY)
     atomic_save_npz(key, timestamps=res.timestamps, actuations=res.actuations, truth=clip.truth,
                     frames=res.frames)
     return res.timestamps, res.actuations
@@ -212,7 +212,7 @@ def real_figures(out_dir: Path, db_path: str, scale: float = 1.0) -> list[Path]:
     import numpy as np
     from solver import report as rp
     from solver.landmarks import parse_landmarks
-    from solver.pipeline import run_conversion
+    from solver.pipeline import ANALYSIS_QUALITY, run_conversion
 
     shared = ROOT.parent / "shared" / "data"
     cap = cv2.VideoCapture(str(shared / "single_face.mp4"))
@@ -236,7 +236,7 @@ def real_figures(out_dir: Path, db_path: str, scale: float = 1.0) -> list[Path]:
         for f in frames:
             w.write(f)
         w.release()
-        res = run_conversion(str(video), parse_landmarks(lm))
+        res = run_conversion(str(video), parse_landmarks(lm), quality=ANALYSIS_QUALITY)
         recs = rc.recognise(res, rc.load_db(db_path))
         for r in recs:
             print(f"single_face.mp4: frames {r.start_frame}-{r.end_frame}: "
@@ -285,7 +285,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     samples = collect(source, subjects, takes, reuse=args.reuse)
     skipped = len(subjects) * 5 * takes - len(samples)
+    from solver.pipeline import ANALYSIS_QUALITY
+
     db = rc.train(samples, options=FeatureOptions(temporal=not args.peak_only),
+                  quality=ANALYSIS_QUALITY if source == "pipeline" else None,
                   source=describe(source, args.subjects, takes)
                   + (f"; {skipped} clip(s) without a detected event in the conversion were left out"
                      if skipped else ""))

@@ -27,24 +27,61 @@ class QualityError(ValueError):
 
 #: Analysis presets: analysis-by-synthesis passes per frame and the working resolution (the
 #: face's larger side, px; larger faces are analysed on downscaled frames, see
-#: ``estimation.WorkingScale``).  ``accurate`` is the default; ``fast`` trades the second pass
-#: and resolution for speed (figures in BENCHMARKS.md, "End to end" and "Round trip").  Below
-#: ~170 px a raised brow is lost in one pass (round trip raise_brow 0.5 px at 175-185 px, 0.8-1.0
-#: px at 140-168 px), hence 200.
+#: ``estimation.WorkingScale``).  ``fast`` (the default of ``convert`` and Analyze) runs one pass on
+#: faces of up to 200 px: the whole ``convert`` runs at over 60 frames/s on a 2-core machine.
+#: ``accurate`` adds a second pass at up to 320 px, about 2.7 times slower, for small or fast local
+#: motions (round trip anger 0.66 against 0.88 px, raise_brow vertices 0.47 against 0.56 px; figures
+#: in BENCHMARKS.md, "End to end" and "Round trip").  Below ~170 px a raised brow is lost in one
+#: pass (round trip raise_brow 0.44 px at 175 px, 0.77 px at 165 px, 0.39 px at 200 px), hence 200.
 QUALITY_PRESETS = {
     "accurate": {"iterations": 2, "max_face_px": 320.0},
     "fast": {"iterations": 1, "max_face_px": 200.0},
 }
-DEFAULT_QUALITY = "accurate"
+DEFAULT_QUALITY = "fast"
+#: The preset of the analysis commands (``train``, ``recognize``) unless ``$FACSPLUS_QUALITY`` says
+#: otherwise: a database records the preset its clips were converted with and ``recognize`` converts
+#: with that one, so features are compared like with like (the shipped database: ``accurate``).
+ANALYSIS_QUALITY = "accurate"
+
+#: Blender's extension preferences (``set_preferences``): used when the environment says nothing.
+_preferred: dict = {}
 
 
-def quality_preset(name: str | None = None) -> tuple[str, dict]:
-    """``(name, options)`` of a preset: ``name``, else ``$FACSPLUS_QUALITY``, else the default."""
-    name = (name or os.environ.get("FACSPLUS_QUALITY") or DEFAULT_QUALITY).strip().lower()
+def set_preferences(*, quality: str | None = None, threads: int | None = None) -> None:
+    """Defaults from Blender's extension preferences.  ``$FACSPLUS_QUALITY`` and
+    ``$FACSPLUS_THREADS``, when set, still win (a shell's ``blender --command facsplus`` run does
+    what the variables say, whatever the preferences are)."""
+    if quality is not None:
+        _check_quality(quality)
+        _preferred["quality"] = quality
+    if threads is not None:
+        _preferred["threads"] = max(1, int(threads))
+
+
+def clear_preferences() -> None:
+    """Forget Blender's preferences (the extension is being disabled)."""
+    _preferred.clear()
+
+
+def _check_quality(name: str) -> str:
+    name = str(name).strip().lower()
     if name not in QUALITY_PRESETS:
         raise QualityError(f"unknown quality {name!r} (FACSPLUS_QUALITY): use "
                            + " or ".join(QUALITY_PRESETS))
+    return name
+
+
+def quality_preset(name: str | None = None) -> tuple[str, dict]:
+    """``(name, options)`` of a preset: ``name``, else ``$FACSPLUS_QUALITY``, else the Blender
+    preference, else :data:`DEFAULT_QUALITY`."""
+    name = _check_quality(name or os.environ.get("FACSPLUS_QUALITY") or _preferred.get("quality")
+                          or DEFAULT_QUALITY)
     return name, dict(QUALITY_PRESETS[name])
+
+
+def analysis_quality() -> str:
+    """The preset ``train`` converts with: ``$FACSPLUS_QUALITY``, else :data:`ANALYSIS_QUALITY`."""
+    return quality_preset(os.environ.get("FACSPLUS_QUALITY") or ANALYSIS_QUALITY)[0]
 
 
 class ConversionCancelled(Exception):
@@ -86,9 +123,9 @@ ProgressFn = Callable[[int, int, float], None]
 
 
 def _set_threads() -> None:
-    """OpenCV threads outside the tracking loop (``FACSPLUS_THREADS``; Blender's preference sets
-    the variable): automatic placement, the video probe.  The loop itself runs on one thread."""
-    value = os.environ.get("FACSPLUS_THREADS")
+    """OpenCV threads outside the tracking loop (``$FACSPLUS_THREADS``, else Blender's preference):
+    automatic placement, the video probe.  The loop itself runs on one thread."""
+    value = os.environ.get("FACSPLUS_THREADS") or _preferred.get("threads")
     if value:
         import cv2
 
@@ -201,8 +238,9 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
     neutral), then each following frame's flow in the face box drives the Kalman/LQR tracker (§5.4).
     ``start`` defaults to F; earlier than F is an error; later tracks from F and reports from
     ``start``.  Without ``landmarks`` the face is placed automatically on frame ``start`` (or 0).
-    ``quality`` names a :data:`QUALITY_PRESETS` entry (default ``$FACSPLUS_QUALITY`` or
-    ``accurate``); ``tracker_options`` override single ``FaceTracker`` options on top of it.
+    ``quality`` names a :data:`QUALITY_PRESETS` entry (default: :func:`quality_preset`'s, i.e.
+    ``$FACSPLUS_QUALITY``, the Blender preference or ``fast``); ``tracker_options`` override single
+    ``FaceTracker`` options on top of it.
     """
     from .estimation import FaceTracker, WorkingScale
     from .facemodel import generic_face

@@ -10,7 +10,8 @@ The database is a JSON file::
     {"format": "facsplus-expression-db", "format_version": 1,
      "model_version": "1", "model_hash": "…" | null, "feature": {"temporal": false, …},
      "classes": ["smile", …], "means": {"smile": [36 floats], …}, "counts": {"smile": 8, …},
-     "subjects": ["synth01", …], "source": "what it was built from"}
+     "subjects": ["synth01", …], "source": "what it was built from",
+     "quality": "accurate" | null}     # the analysis preset of its conversions
 
 It is only valid for the solver model version it was trained with (actuations of another model
 version mean something else), so loading one from another version raises :class:`DatabaseError`.
@@ -80,6 +81,11 @@ class ResultSeries:
     def model_hash(self) -> str | None:
         return self.metadata.get("model_hash")
 
+    @property
+    def quality(self) -> str | None:
+        """The analysis preset the conversion ran with (a result's JSON ``parameters.quality``)."""
+        return self.metadata.get("quality") or (self.metadata.get("parameters") or {}).get("quality")
+
 
 def load_result(path) -> ResultSeries:
     """Read a result ``.npz`` written by ``facsplus convert --result`` (keys: DESIGN.md)."""
@@ -134,6 +140,8 @@ def as_series(obj) -> ResultSeries:
     a = np.asarray(obj.actuations, dtype=np.float64)
     frames = np.asarray(getattr(obj, "frames", np.arange(a.shape[0])), dtype=np.int64)
     meta = dict(getattr(obj, "metadata", {}) or {})
+    if getattr(obj, "quality", None):             # a ConversionResult
+        meta.setdefault("quality", obj.quality)
     ts = np.asarray(getattr(obj, "timestamps", frames / 30.0), dtype=np.float64)
     return ResultSeries(actuations=a, frames=frames, timestamps=_fix_timestamps(ts, frames, meta),
                         metadata=meta, displacements=getattr(obj, "displacements", None))
@@ -160,11 +168,13 @@ def _model_hash() -> str | None:
 
 
 def train(samples: Iterable[tuple], *, options: FeatureOptions = FeatureOptions(),
-          fps: float = 30.0, source: str = "", model_hash: str | None = None) -> dict:
+          fps: float = 30.0, source: str = "", model_hash: str | None = None,
+          quality: str | None = None) -> dict:
     """Build a database from ``(actuations, label, subject[, timestamps])`` samples (§7.2).
 
     Each sample's dominant event gives one feature; a class mean is the normalised mean of its
-    features.  Labels must be expression-library names (DESIGN.md).
+    features.  Labels must be expression-library names (DESIGN.md).  ``quality``: the analysis
+    preset the samples were converted with (``recognize`` converts videos with the same one).
     """
     feats: dict[str, list[np.ndarray]] = {}
     subjects: set[str] = set()
@@ -195,7 +205,7 @@ def train(samples: Iterable[tuple], *, options: FeatureOptions = FeatureOptions(
             "means": {c: [round(float(v), 6) for v in class_mean(np.array(feats[c]))]
                       for c in classes},
             "counts": {c: len(feats[c]) for c in classes},
-            "subjects": sorted(subjects), "source": source}
+            "subjects": sorted(subjects), "source": source, "quality": quality}
 
 
 def save_db(db: dict, path) -> None:
@@ -355,7 +365,9 @@ def _exit_code(exc: BaseException) -> int:
     return 1
 
 
-def _load_clip(video: str, landmarks: str | None, convert: Callable | None) -> ResultSeries:
+def _load_clip(video: str, landmarks: str | None, convert: Callable | None,
+               quality: str) -> ResultSeries:
+    """A result .npz as it is; a video through ``convert(video, landmarks, quality)``."""
     if video.lower().endswith(".npz"):
         return load_result(video)
     if convert is None:
@@ -363,7 +375,7 @@ def _load_clip(video: str, landmarks: str | None, convert: Callable | None) -> R
                             f"instead", exit_code=2)
     if not Path(video).exists():
         raise ResultError(f"cannot read video {video}: no such file")
-    return as_series(convert(video, landmarks))
+    return as_series(convert(video, landmarks, quality))
 
 
 def read_training_list(list_csv) -> list[dict]:
@@ -409,15 +421,21 @@ def train_command(list_csv, out_db, *, convert: Callable | None = None, temporal
     stdout = stdout or sys.stdout
     stderr = stderr or sys.stderr
     try:
+        from .pipeline import analysis_quality
+
         rows = read_training_list(list_csv)
-        samples, hashes = [], set()
+        quality = analysis_quality()
+        samples, hashes, qualities = [], set(), set()
         for row in rows:
-            s = _load_clip(row["video"], row["landmarks"], convert)
+            s = _load_clip(row["video"], row["landmarks"], convert, quality)
             samples.append((s.actuations, row["label"], row["subject"], s.timestamps))
             hashes.add(s.model_hash)
+            qualities.add(s.quality)
         hashes.discard(None)
         mh = hashes.pop() if len(hashes) == 1 else None
+        # (results of unknown or mixed presets: the database cannot say which one to match)
         db = train(samples, options=FeatureOptions(temporal=temporal), model_hash=mh,
+                   quality=qualities.pop() if len(qualities) == 1 else None,
                    source=f"trained with 'facsplus train' from {Path(list_csv).name} "
                           f"({len(samples)} clips)")
         save_db(db, out_db)
@@ -458,8 +476,12 @@ def recognize_command(path, *, landmarks=None, db=None, as_json: bool = False,
     stdout = stdout or sys.stdout
     stderr = stderr or sys.stderr
     try:
+        from .pipeline import ANALYSIS_QUALITY
+
         database = load_db(db)
-        series = _load_clip(str(path), landmarks, convert)
+        # Videos are converted with the preset the database was built with (like with like).
+        quality = database.get("quality") or ANALYSIS_QUALITY
+        series = _load_clip(str(path), landmarks, convert, quality)
         recs = recognise(series, database)
     except (DatabaseError, ResultError, TrainingError, AnalysisError) as exc:
         print(f"facsplus recognize: {exc}", file=stderr)
@@ -471,6 +493,9 @@ def recognize_command(path, *, landmarks=None, db=None, as_json: bool = False,
     if mh and dbh and mh != dbh:
         print(f"facsplus recognize: note: the database was trained on face model {dbh[:12]}, "
               f"this result uses {mh[:12]}", file=stderr)
+    if series.quality and database.get("quality") and series.quality != database["quality"]:
+        print(f"facsplus recognize: note: the database was built with the "
+              f"'{database['quality']}' analysis, this result with '{series.quality}'", file=stderr)
     if as_json:
         json.dump({"events": [r.as_dict() for r in recs]}, stdout)
         stdout.write("\n")

@@ -389,32 +389,49 @@ def test_load_result_bad_file_changes_nothing(empty_scene, addon, tmp_path):
         assert sio.scene_state() == before
 
 
-def test_preferences_set_cache_folder_and_threads(addon, tmp_path, monkeypatch):
+def test_preferences_set_cache_folder_threads_and_quality(addon, tmp_path, monkeypatch):
     import os
 
     import bpy
 
     props = importlib.import_module(addon.__name__ + ".facsplus_addon.properties")
     cache = importlib.import_module(addon.__name__ + ".solver.cache")
+    pipeline = importlib.import_module(addon.__name__ + ".solver.pipeline")
     prefs = bpy.context.preferences.addons[addon.__name__].preferences
     monkeypatch.delenv("FACSPLUS_CACHE_DIR", raising=False)
-    monkeypatch.setenv("FACSPLUS_QUALITY", "accurate")     # restored after the test
-    monkeypatch.setenv("FACSPLUS_THREADS", "1")
+    monkeypatch.delenv("FACSPLUS_QUALITY", raising=False)     # restored after the test
+    monkeypatch.delenv("FACSPLUS_THREADS", raising=False)
     default = Path(props.default_cache_dir())
     assert default.is_dir() and Path(os.environ["BLENDER_USER_RESOURCES"]) in default.parents
     prefs.cache_dir = str(tmp_path / "mycache")
     assert cache.cache_dir() == tmp_path / "mycache"
     prefs.cache_dir = ""
     assert cache.cache_dir() == default
-    prefs.threads = 1
-    assert os.environ["FACSPLUS_THREADS"] == "1"
-    prefs.threads = 2
-    assert os.environ["FACSPLUS_THREADS"] == "2"
-    pipeline = importlib.import_module(addon.__name__ + ".solver.pipeline")
-    prefs.quality = "fast"
-    assert os.environ["FACSPLUS_QUALITY"] == "fast" and pipeline.quality_preset()[0] == "fast"
+    import cv2
+    threads = cv2.getNumThreads()
+    try:
+        prefs.threads = 1
+        pipeline._set_threads()
+        assert cv2.getNumThreads() == 1
+        prefs.threads = 2
+        pipeline._set_threads()
+        assert cv2.getNumThreads() == 2 and "FACSPLUS_THREADS" not in os.environ
+        monkeypatch.setenv("FACSPLUS_THREADS", "1")            # the environment wins
+        pipeline._set_threads()
+        assert cv2.getNumThreads() == 1
+    finally:
+        cv2.setNumThreads(threads)
+    # Analysis quality: the preference is the default (fast as shipped) ...
+    assert prefs.quality == "fast" and pipeline.quality_preset()[0] == "fast"
     prefs.quality = "accurate"
     assert pipeline.quality_preset() == ("accurate", pipeline.QUALITY_PRESETS["accurate"])
+    # ... the shell's $FACSPLUS_QUALITY overrides it (``blender --command facsplus`` runs as the
+    # variable says), and nothing is written to the environment
+    monkeypatch.setenv("FACSPLUS_QUALITY", "fast")
+    assert pipeline.quality_preset()[0] == "fast"
+    monkeypatch.delenv("FACSPLUS_QUALITY")
+    prefs.quality = "fast"
+    assert pipeline.quality_preset()[0] == "fast" and "FACSPLUS_QUALITY" not in os.environ
 
 
 def test_load_result_applies_shell_outputs(empty_scene, addon, clip, model, tmp_path):

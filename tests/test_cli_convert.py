@@ -53,8 +53,9 @@ def smile_take(tmp_path_factory):
     return video, landmarks, clip
 
 
-def test_convert_writes_every_output(main, smile_take, tmp_path, capfd):
+def test_convert_writes_every_output(main, smile_take, tmp_path, capfd, monkeypatch):
     video, landmarks, clip = smile_take
+    monkeypatch.delenv("FACSPLUS_QUALITY", raising=False)     # the default preset
     out = {k: tmp_path / f"take.{k}" for k in ("blend", "csv", "json", "npz")}
     code = main(["convert", str(video), "--landmarks", str(landmarks), "--out", str(out["blend"]),
                  "--csv", str(out["csv"]), "--json", str(out["json"]), "--result", str(out["npz"])])
@@ -80,6 +81,7 @@ def test_convert_writes_every_output(main, smile_take, tmp_path, capfd):
         assert key in meta, key
     assert meta["video"]["frames"] == N_FRAMES and meta["range"] == [0, N_FRAMES - 1]
     assert set(meta["timings_s"]) == {"decode", "flow", "estimation", "keyframes", "save", "total"}
+    assert meta["parameters"]["quality"] == "fast"
 
     with np.load(out["npz"]) as z:
         assert z["actuations"].shape == (N_FRAMES, len(ACTUATOR_IDS))

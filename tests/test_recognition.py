@@ -143,17 +143,20 @@ def test_train_command_from_results_and_videos(subjects, tmp_path):
     (tmp_path / "list.csv").write_text("\n".join(rows) + "\n")
     calls = []
 
-    def convert(video, landmarks):
-        calls.append((video, landmarks))
-        return rc.ResultSeries(m, np.arange(len(t)), t, {"model_hash": "abc"})
+    def convert(video, landmarks, quality):
+        calls.append((video, landmarks, quality))
+        return rc.ResultSeries(m, np.arange(len(t)), t, {"model_hash": "abc", "quality": quality})
 
     out, err = io.StringIO(), io.StringIO()
     code = rc.train_command(tmp_path / "list.csv", tmp_path / "db.json", convert=convert,
                             stdout=out, stderr=err)
     assert code == 0, err.getvalue()
-    assert calls == [(str(tmp_path / "clip.mp4"), str(tmp_path / "clip.landmarks.json"))]
+    # videos are converted with the analysis preset (not convert's faster default) ...
+    assert calls == [(str(tmp_path / "clip.mp4"), str(tmp_path / "clip.landmarks.json"), "accurate")]
     db = rc.load_db(tmp_path / "db.json")
     assert db["counts"]["anger"] == 3 and db["model_hash"] == "abc"
+    # ... and the results of unknown preset (the .npz rows) leave the database's preset open
+    assert db["quality"] is None
     assert "trained 11 clips of 3 subjects" in out.getvalue()
     # without the pipeline a video cannot be used
     err = io.StringIO()
@@ -261,9 +264,43 @@ def test_conversion_errors_keep_the_convert_exit_codes(tmp_path):
     (tmp_path / "v.mp4").write_bytes(b"x")
     for exc, code in ((VideoError("v.mp4: not a video"), 3), (NoFaceError("no face found"), 4),
                       (RuntimeError("tracker exploded"), 1)):
-        def convert(video, landmarks, exc=exc):
+        def convert(video, landmarks, quality, exc=exc):
             raise exc
         err = io.StringIO()
         assert rc.recognize_command(tmp_path / "v.mp4", convert=convert, stdout=io.StringIO(),
                                     stderr=err) == code
         assert err.getvalue().count("\n") == 1 and str(exc) in err.getvalue()
+
+
+def test_recognize_converts_videos_with_the_database_preset(subjects, tmp_path, monkeypatch):
+    """A database records the preset its clips were converted with; ``recognize`` converts a
+    video with that one, whatever ``convert``'s default or ``$FACSPLUS_QUALITY`` is, and notes a
+    result of another preset."""
+    monkeypatch.setenv("FACSPLUS_QUALITY", "fast")
+    spec = ss.make_clip(subjects[4], "surprise")
+    t, m = _measured(spec)
+    (tmp_path / "v.mp4").write_bytes(b"converted by the callable")
+    calls = []
+
+    def convert(video, landmarks, quality):
+        calls.append(quality)
+        return rc.ResultSeries(m, np.arange(len(t)), t, {"quality": quality})
+
+    for quality in ("accurate", "fast", None):
+        db = rc.train(_samples(subjects[:3], takes=1), quality=quality)
+        rc.save_db(db, tmp_path / "db.json")
+        out, err = io.StringIO(), io.StringIO()
+        assert rc.recognize_command(tmp_path / "v.mp4", db=tmp_path / "db.json", convert=convert,
+                                    stdout=out, stderr=err) == 0, err.getvalue()
+        assert out.getvalue().startswith("event 1:") and ": surprise\n" in out.getvalue()
+        assert err.getvalue() == ""
+    # a database without a recorded preset (built before presets existed) means accurate
+    assert calls == ["accurate", "fast", "accurate"]
+    assert rc.load_db()["quality"] == "accurate"          # the shipped database
+    # a result .npz converted with another preset than the database's: a one-line note
+    res = _write_result(tmp_path / "r.npz", m, t, meta={"parameters": {"quality": "fast"}})
+    db = rc.train(_samples(subjects[:3], takes=1), quality="accurate")
+    rc.save_db(db, tmp_path / "db.json")
+    out, err = io.StringIO(), io.StringIO()
+    assert rc.recognize_command(res, db=tmp_path / "db.json", stdout=out, stderr=err) == 0
+    assert err.getvalue().count("\n") == 1 and "'accurate' analysis, this result with 'fast'" in err.getvalue()
