@@ -30,10 +30,39 @@ COLOURS = [(40, 40, 220), (30, 150, 30), (200, 90, 20), (20, 160, 200), (160, 40
            (0, 120, 255)]
 
 
-def main() -> int:
+def lucas_kanade_corners(video: Path, points: np.ndarray, first: int) -> tuple[np.ndarray, np.ndarray]:
+    """An independent track of ``points`` (OpenCV's pyramidal Lucas–Kanade, frame to frame from
+    the landmark frame ``first``): (T, k, 2) positions and (T, k) whether that frame's step passed
+    a forward–backward check (< 1 px; the chain goes on either way)."""
+    grays = [cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) for _, _, bgr in read_frames(video)]
+    track = np.full((len(grays), len(points), 2), np.nan, np.float32)
+    ok = np.zeros((len(grays), len(points)), bool)
+    track[first], ok[first] = points, True
+    params = dict(winSize=(15, 15), maxLevel=3,
+                  criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    for order in (range(first + 1, len(grays)), range(first - 1, -1, -1)):
+        prev = first
+        for i in order:
+            p0 = track[prev].reshape(-1, 1, 2)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(grays[prev], grays[i], p0, None, **params)
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(grays[i], grays[prev], p1, None, **params)
+            good = (st[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm((back - p0)[:, 0], axis=1) < 1.0)
+            track[i], ok[i] = p1[:, 0], good
+            prev = i
+    return track, ok
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(description="issue 6's real-footage check")
+    ap.add_argument("--quality", default=None, help="analysis preset (default: the pipeline's)")
+    ap.add_argument("--no-images", action="store_true", help="print only")
+    args = ap.parse_args(argv)
     video = DATA / "single_face.mp4"
     lm = load_landmarks(DATA / "single_face.landmarks.json")
-    r = run_conversion(video, lm)
+    r = run_conversion(video, lm, quality=args.quality)
+    print(f"quality: {r.quality}")
     a = r.actuations
     zyg = (a[:, ACTUATOR_IDS.index("zygomatic_major_l")] + a[:, ACTUATOR_IDS.index("zygomatic_major_r")]) / 2
     neutral, smile = zyg[(r.frames >= 0) & (r.frames <= 14)], zyg[(r.frames >= 22) & (r.frames <= 67)]
@@ -44,6 +73,20 @@ def main() -> int:
           f"frames 22-67 mean {smile.mean():.3f}; ratio {ratio:.1f}x; 3-sigma bound {three_sigma:.4f}: "
           f"{'PASS' if ok else 'FAIL'}")
     print(f"frames failed: {r.frames_failed}; clipped actuations: {r.clipped_actuations}; timings {r.timings}")
+
+    # Do the tracked mouth corners follow the real ones?  Against an independent Lucas–Kanade
+    # track of the same two points (frames where its forward–backward check holds).
+    corners = [LANDMARK_NAMES.index("mouth_corner_l"), LANDMARK_NAMES.index("mouth_corner_r")]
+    start = int(np.flatnonzero(r.frames == lm.frame)[0])
+    lk, lk_ok = lucas_kanade_corners(video, r.landmarks_px[start, corners], lm.frame)
+    lk, lk_ok = lk[r.frames], lk_ok[r.frames]
+    dist = np.linalg.norm(r.landmarks_px[:, corners] - lk, axis=-1)
+    moved = np.linalg.norm(lk - lk[start], axis=-1)
+    print(f"mouth corners against Lucas-Kanade ({int(lk_ok.sum())}/{lk_ok.size} corner-frames pass its check): "
+          f"mean {np.nanmean(dist[lk_ok]):.2f} px, 95th percentile {np.nanpercentile(dist[lk_ok], 95):.2f} px, "
+          f"max {np.nanmax(dist[lk_ok]):.2f} px; the corners move up to {np.nanmax(moved[lk_ok]):.1f} px")
+    if args.no_images:
+        return 0 if ok else 1
 
     groups = a @ group_matrix().T
     img = canvas(960, 420)
@@ -58,7 +101,6 @@ def main() -> int:
     out = ROOT / "docs" / "img"
     write_png(out / "real_footage_actuations.png", img)
 
-    corners = [LANDMARK_NAMES.index("mouth_corner_l"), LANDMARK_NAMES.index("mouth_corner_r")]
     tiles = []
     for index, _, bgr in read_frames(video):
         if index in (0, 40, 67):
