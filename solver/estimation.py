@@ -809,8 +809,11 @@ class FaceTracker:
         b = c - Ai @ (c + np.array([pose.tx, pose.ty]))
 
         def placement_coords(xs, ys):
-            return ((Ai[0, 0] * xs + Ai[0, 1] * ys + b[0]).astype(np.float32),
-                    (Ai[1, 0] * xs + Ai[1, 1] * ys + b[1]).astype(np.float32))
+            # (a row plus a column, summed in float64 straight into the float32 plane: one
+            # full-size pass instead of three and a cast)
+            shape = (ys.shape[0], xs.shape[1])
+            return tuple(np.add(A0 * xs, A1 * ys + c0, out=np.empty(shape, np.float32), casting="unsafe")
+                         for A0, A1, c0 in ((Ai[0, 0], Ai[0, 1], b[0]), (Ai[1, 0], Ai[1, 1], b[1])))
 
         gs = max(1, int(self.o.warp_step))
         w, h = bx1 - bx0, by1 - by0
