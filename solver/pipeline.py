@@ -52,8 +52,7 @@ def set_preferences(*, quality: str | None = None, threads: int | None = None) -
     ``$FACSPLUS_THREADS``, when set, still win (a shell's ``blender --command facsplus`` run does
     what the variables say, whatever the preferences are)."""
     if quality is not None:
-        _check_quality(quality)
-        _preferred["quality"] = quality
+        _preferred["quality"] = _check_quality(quality)
     if threads is not None:
         _preferred["threads"] = max(1, int(threads))
 

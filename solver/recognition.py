@@ -356,7 +356,7 @@ def _exit_code(exc: BaseException) -> int:
     if isinstance(exc, (FileNotFoundError, ResultError)) or name in ("VideoError",
                                                                      "LandmarkFileError"):
         return 3
-    if name in ("LandmarkError", "PlacementError"):
+    if name in ("LandmarkError", "PlacementError", "QualityError"):
         return 2
     if name == "NoFaceError":
         return 4

@@ -296,6 +296,15 @@ def test_recognize_converts_videos_with_the_database_preset(subjects, tmp_path, 
         assert err.getvalue() == ""
     # a database without a recorded preset (built before presets existed) means accurate
     assert calls == ["accurate", "fast", "accurate"]
+    # an unknown $FACSPLUS_QUALITY is a usage error for train, as for convert (one line, exit 2)
+    monkeypatch.setenv("FACSPLUS_QUALITY", "bogus")
+    (tmp_path / "list.csv").write_text("video,landmarks,label,subject\nv.mp4,,smile,s1\n")
+    err = io.StringIO()
+    assert rc.train_command(tmp_path / "list.csv", tmp_path / "db2.json", convert=convert,
+                            stderr=err) == 2
+    assert "unknown quality 'bogus'" in err.getvalue() and err.getvalue().count("\n") == 1
+    assert not (tmp_path / "db2.json").exists()
+    monkeypatch.setenv("FACSPLUS_QUALITY", "fast")
     assert rc.load_db()["quality"] == "accurate"          # the shipped database
     # a result .npz converted with another preset than the database's: a one-line note
     res = _write_result(tmp_path / "r.npz", m, t, meta={"parameters": {"quality": "fast"}})
