@@ -434,8 +434,9 @@ class ModalEstimator:
           landmark RMS 0.45 → 0.57 px; the combination's small depressor labii lost, r −0.18).
         * **Parts of one muscle** (``sparsity_groups``; the ``accurate`` preset groups the parts
           of the frontalis, the orbicularis oculi and the orbicularis oris, ``MUSCLE_PARTS``).
-          The orbicularis oculi's orbital part (AU6) and palpebral part (AU7) are one sphincter; their visible static responses are nearly collinear (cosine 0.944:
-          the palpebral's lid motion is a tighter version of the orbital's ring), so with a prior
+          The orbicularis oculi's orbital part (AU6) and palpebral part (AU7) are one sphincter;
+          their visible static responses are nearly collinear (cosine 0.944: the palpebral's lid
+          motion is a tighter version of the orbital's ring), so with a prior
           per part the estimator picks one of them all or nothing, on the few per cent of motion
           at the lids where the flow is least reliable — and the log prior then keeps the choice
           (its MM weights follow the previous frame).  Round trip, finest flow window σ 5 px:
