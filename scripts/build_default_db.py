@@ -5,7 +5,7 @@
                                                  [--reuse] [--figures DIR | --figures-only]
 
 The shipped database is ``--source pipeline`` (what ``auto`` picks when the pipeline works):
-200 conversions, about 40 minutes on 2 cores; ``--reuse`` takes stored conversions of identical
+200 conversions, about 14 minutes on 2 cores; ``--reuse`` takes stored conversions of identical
 clips.
 
 Sources of the training actuations, best first (``auto`` takes the first one that works):
