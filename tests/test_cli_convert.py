@@ -175,9 +175,12 @@ def test_sigint_exits_130_and_leaves_nothing(smile_take, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     env = dict(os.environ, FACSPLUS_PYTHON=sys.executable)
+    # (as a terminal's Ctrl-C finds it: a test run started in the background, e.g. under nohup,
+    # would hand the command an ignored SIGINT, which Python then keeps ignoring)
     proc = subprocess.Popen([str(ROOT / "facsplus"), "convert", str(long_video), "--landmarks",
                              str(landmarks), "--out", str(out / "l.blend"), "--csv", str(out / "l.csv")],
-                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     seen = ""
     while time.time() < deadline:  # wait until frames are being analysed
