@@ -30,7 +30,7 @@ class QualityError(ValueError):
 #: face's larger side, px; larger faces are analysed on downscaled frames, see
 #: ``estimation.WorkingScale``).  ``fast`` (the default of ``convert`` and Analyze) runs one pass on
 #: faces of up to 200 px: the whole ``convert`` runs at over 60 frames/s on a 2-core machine.
-#: ``accurate`` adds a second pass at up to 320 px, about 2.7 times slower, for small or fast local
+#: ``accurate`` adds a second pass at up to 320 px, about 2.6 times slower, for small or fast local
 #: motions (round trip anger 0.54 against 0.88 px, raise_brow vertices 0.45 against 0.56 px; figures
 #: in BENCHMARKS.md, "End to end" and "Round trip").  Below ~170 px a raised brow is lost in one
 #: pass (round trip raise_brow 0.44 px at 175 px, 0.77 px at 165 px, 0.39 px at 200 px), hence 200.
