@@ -30,11 +30,11 @@ COLOURS = [(40, 40, 220), (30, 150, 30), (200, 90, 20), (20, 160, 200), (160, 40
            (0, 120, 255)]
 
 
-def lucas_kanade_corners(video: Path, points: np.ndarray, first: int) -> tuple[np.ndarray, np.ndarray]:
+def lucas_kanade_corners(frames: list, points: np.ndarray, first: int) -> tuple[np.ndarray, np.ndarray]:
     """An independent track of ``points`` (OpenCV's pyramidal Lucas–Kanade, frame to frame from
     the landmark frame ``first``): (T, k, 2) positions and (T, k) whether that frame's step passed
     a forward–backward check (< 1 px; the chain goes on either way)."""
-    grays = [cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) for _, _, bgr in read_frames(video)]
+    grays = [cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) for bgr in frames]
     track = np.full((len(grays), len(points), 2), np.nan, np.float32)
     ok = np.zeros((len(grays), len(points)), bool)
     track[first], ok[first] = points, True
@@ -78,7 +78,8 @@ def main(argv=None) -> int:
     # track of the same two points (frames where its forward–backward check holds).
     corners = [LANDMARK_NAMES.index("mouth_corner_l"), LANDMARK_NAMES.index("mouth_corner_r")]
     start = int(np.flatnonzero(r.frames == lm.frame)[0])
-    lk, lk_ok = lucas_kanade_corners(video, r.landmarks_px[start, corners], lm.frame)
+    frames = [bgr for _, _, bgr in read_frames(video)]     # (decoded once: the track and the tiles)
+    lk, lk_ok = lucas_kanade_corners(frames, r.landmarks_px[start, corners], lm.frame)
     lk, lk_ok = lk[r.frames], lk_ok[r.frames]
     dist = np.linalg.norm(r.landmarks_px[:, corners] - lk, axis=-1)
     moved = np.linalg.norm(lk - lk[start], axis=-1)
@@ -102,7 +103,7 @@ def main(argv=None) -> int:
     write_png(out / "real_footage_actuations.png", img)
 
     tiles = []
-    for index, _, bgr in read_frames(video):
+    for index, bgr in enumerate(frames):
         if index in (0, 40, 67):
             row = int(np.flatnonzero(r.frames == index)[0])
             tile = bgr.copy()
