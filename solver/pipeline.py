@@ -95,7 +95,7 @@ def quality_preset(name: str | None = None) -> tuple[str, dict]:
 
 def analysis_quality() -> str:
     """The preset ``train`` converts with: ``$FACSPLUS_QUALITY``, else :data:`ANALYSIS_QUALITY`."""
-    return quality_preset(os.environ.get("FACSPLUS_QUALITY") or ANALYSIS_QUALITY)[0]
+    return _check_quality(os.environ.get("FACSPLUS_QUALITY") or ANALYSIS_QUALITY)
 
 
 class ConversionCancelled(Exception):
