@@ -979,7 +979,11 @@ class FaceTracker:
         W3 = np.stack([p_ * p_ * a_ + 2 * p_ * r_ * b_ + r_ * r_ * c_,
                        p_ * q_ * a_ + (p_ * t_ + r_ * q_) * b_ + r_ * t_ * c_,
                        q_ * q_ * a_ + 2 * q_ * t_ * b_ + t_ * t_ * c_], 1)
-        return {"y": y, "W3": W3, "Mlin": Mlin, "pose": new_pose, "photometric": photometric, "Wi": Wi}
+        # The per-vertex information the filter uses (trace, placement px⁻²): bounded by the model
+        # floor, so a frame identical to the synthesis (a duplicated frame, a noise-free render)
+        # cannot set an unreachable reference for the confidence's coverage.
+        return {"y": y, "W3": W3, "Mlin": Mlin, "pose": new_pose, "photometric": photometric,
+                "info": a_ + c_}
 
     def step(self, gray, flow=None, cov=None) -> FrameResult:
         """Analyse the next frame (Figure 5-11: predict, measure through 𝓜, correct, control)."""
@@ -1050,7 +1054,7 @@ class FaceTracker:
             self.last_steps_px.append(step_px)
             if step_px < self.o.iteration_tol_px:
                 break                      # converged: another pass would not move the estimate
-        photometric, Wi = ms["photometric"], ms["Wi"]
+        photometric, wsum = ms["photometric"], ms["info"]
         # Innovation against the prior (the first linearisation), residual against the posterior.
         nu = (y - self.Cq @ x_prior[:k])
         nu_px = np.hypot(*(nu.reshape(-1, 2) @ Mlin.T).T)
@@ -1060,7 +1064,6 @@ class FaceTracker:
         # corrected model explains (posterior residual within the gate).  A covered face gives
         # little information or flow no face shape can explain; a fast expression gives a large
         # innovation but a small residual, so it is not mistaken for a loss.
-        wsum = Wi[:, 0] + Wi[:, 2]
         info_total = float(wsum.sum())
         inlier = float((wsum * (res_px < self.o.inlier_px)).sum() / max(info_total, 1e-300))
         if self.info_ref is None:

@@ -68,6 +68,24 @@ def test_recovers_a_synthetic_head_similarity(scene):
     assert np.abs(r.actuations).max() < 0.1           # rigid motion is not explained by muscles
 
 
+def test_a_duplicated_placement_frame_does_not_lose_the_face(scene):
+    """A frame identical to the placement frame (a duplicated frame, a still start, a noise-free
+    render) measures the face perfectly; the confidence's reference must not be set by it, or
+    every ordinary frame after it would look like a lost face."""
+    model, physics, placement, ref = scene
+    tr = FaceTracker(model, physics, placement, ref, 30.0)
+    rng = np.random.default_rng(4)
+    c = tr.pose0.center
+    results = [tr.step(ref.copy()), tr.step(ref.copy())]
+    for truth in [(1.0, -0.5, 1.01, 1.0), (2.0, -1.0, 1.02, 2.0), (2.0, -1.0, 1.02, 2.0)]:
+        results.append(tr.step(_noisy(_rigid(ref, Pose(*truth, center=c)), rng)))
+    # (Before the fix these ordinary noisy frames scored 0.66-0.81: a third of the face's
+    # information "missing" against the perfect match; an expression then fell below 0.45.)
+    assert all(r.confidence >= 0.9 for r in results), [round(r.confidence, 2) for r in results]
+    tx, ty, s, roll = results[-1].pose
+    assert abs(tx - 2.0) < 0.3 and abs(ty + 1.0) < 0.3 and abs(roll - 2.0) < 0.3
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["static", "noise"])
 def test_static_and_pure_noise_videos_stay_near_zero(scene, kind):

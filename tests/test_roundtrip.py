@@ -59,3 +59,21 @@ def test_same_model_smile_has_no_crosstalk_into_inactive_groups(tmp_path):
     assert max(s["leak"].values()) <= 0.15, s["leak"]
     assert all(v >= 0.9 for v in s["r"].values()), s["r"]
     assert s["lm_rms"] <= s["lm_goal"], s
+
+
+@pytest.mark.slow
+def test_noise_free_render_is_tracked_throughout(tmp_path):
+    """A clip without camera noise or compression (a CG render; a duplicated frame is the same
+    case) matches the synthesis perfectly while the face is still.  That frame must not become the
+    confidence's reference: every frame with an expression would then look like a lost face
+    (before the fix: 20 of these 26 frames were held at neutral, at confidence 0.1-0.2)."""
+    model = generic_face()
+    physics = face_physics(model)
+    ref = astronaut_frame()
+    placement = fit_face(model, LANDMARKS, (ref.shape[1], ref.shape[0]))
+    clip = make_clip("anger", ref, model, placement, physics, 30.0, frames=26, seed=13, noise=0.0,
+                     codec=False, head=False, workdir=tmp_path)
+    tracker, out = analyse(clip, model, physics, placement, 30.0)
+    s = scores(clip, out, tracker)
+    assert s["frames_failed"] == 0, out["confidence"].round(2)
+    assert s["lm_rms"] <= 2 * s["lm_goal"], s
