@@ -56,6 +56,9 @@ def main(argv=None) -> int:
     from solver.pipeline import quality_preset
     quality, preset = quality_preset(args.quality)
     cases = [c for c in args.cases.split(",") if c]
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        ap.error(f"unknown case {unknown[0]!r}: use {', '.join(CASES)}")
     est_kw = dict(preset.pop("estimator", None) or {})       # the preset's estimator options ...
     if args.sparsity is not None:                             # ... with --sparsity on top
         est_kw["sparsity"] = args.sparsity
@@ -70,7 +73,8 @@ def main(argv=None) -> int:
     print(f"models ready in {time.perf_counter() - t0:.1f} s (generator: {len(gm.vertices)} vertices)")
     rows = []
     worst = None
-    for i, case in enumerate(cases):
+    for case in cases:
+        i = CASES.index(case)            # the case's own seed: a --cases subset repeats the full table's clips
         for kind in ("perturbed", "same model"):
             gen = (gm, gpl, gph) if kind == "perturbed" else (model, placement, physics)
             t1 = time.perf_counter()
@@ -119,11 +123,14 @@ def main(argv=None) -> int:
         "",
         "Extra columns: *Ψq̂ lm* = landmark RMS of the Kalman estimate itself (modal basis) instead of the "
         "shape keys `U a`; *exact-fit leak* = the largest inactive group of the best bounded fit of the 36 "
-        "shape keys to the true apex motion (no flow, no noise) — the identifiability limit of the muscle set.",
+        "shape keys to the true apex motion (no flow, no noise) — the identifiability limit of the muscle set; "
+        "what limits *vertices*: *measured* = the flow's own last-pass vertex motion (mapped by 𝓜) at the same "
+        "vertices, *span floor* = the best unbounded per-frame fit of the 36 shape keys to the true motion "
+        "(no estimate `U a` can do better).",
         "",
-        "| case | clip by | landmarks px (goal) | Ψq̂ lm | vertices px (goal) | pose px / ° / % | r active groups | "
-        "inactive peak / top | exact-fit leak | R/L | failed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| case | clip by | landmarks px (goal) | Ψq̂ lm | vertices px (goal) | measured / span floor | "
+        "pose px / ° / % | r active groups | inactive peak / top | exact-fit leak | R/L | failed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in rows:
         o = s["ok"]
@@ -131,6 +138,7 @@ def main(argv=None) -> int:
         lines.append(
             f"| {s['case']} | {s['kind']} | {s['lm_rms']:.2f} ({s['lm_goal']:.2f}) {y(o['lm'])} | "
             f"{s['lm_modal_rms']:.2f} | {s['v_rms']:.2f} ({s['v_goal']:.2f}) {y(o['v'])} | "
+            f"{s['v_measured_rms']:.2f} / {s['v_span_rms']:.2f} | "
             f"{s['pose_t']:.2f} / {s['pose_r']:.2f} / {s['pose_s']:.2f} {y(o['pose'])} | "
             f"{_fmt_groups(s['r'])} {y(o['r'])} | {_fmt_groups(s['leak'])} {y(o['leak'])} | "
             f"{s['fit_leak']:.2f} | {lr} | {s['frames_failed']} |")

@@ -994,6 +994,7 @@ class FaceTracker:
         g = _as_gray_float(gray, self.ref.shape)
         self._last_gray = g
         self.frames += 1
+        self.last_measurement = None          # (set by _measure; stays None while searching)
         k = self.rm.k
         m = self.mapping
         est = self.est

@@ -352,15 +352,23 @@ def analyse(clip: Clip, model, physics, placement, fps: float, *, max_face_px=No
     tr = FaceTracker(model, physics, ws.placement, ws.frame(clip.frames[0]), fps, **tracker_options)
     res = [ws.result(tr.neutral_result())]
     qs = [np.zeros(tr.rm.k)]
+    # The flow's own vertex measurement (last pass, placement px of the clip): what the estimate
+    # was given, so scores() can separate measurement error from the model's (NaN: not measured).
+    measured_idx = tr.meas_idx
+    measured = [np.zeros((len(measured_idx), 2))]
     for f in clip.frames[1:]:
         res.append(ws.result(tr.step(ws.frame(f))))
         qs.append(tr.est.x[:tr.rm.k].copy())     # the Kalman estimate in the reduced basis
+        m_ = tr.last_measurement
+        measured.append(np.full((len(measured_idx), 2), np.nan) if m_ is None else m_ / ws.s)
     if ws.s != 1.0:
         clipped = tr.est.clip_count
         tr = FaceTracker(model, physics, placement, clip.frames[0], fps, **tracker_options)
         tr.est.clip_count = clipped
     return tr, {
         "q": np.array(qs),
+        "measured": np.array(measured),
+        "measured_idx": np.asarray(measured_idx),
         "actuations": np.array([r.actuations for r in res]),
         "landmarks_px": np.array([r.landmarks_px for r in res]),
         "pose": np.array([r.pose for r in res]),
@@ -408,6 +416,22 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     seen[edge] = False
     v_err = float(np.sqrt(((est_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
     v_motion = float(np.sqrt((truth_v[:, seen] ** 2).sum(-1).mean()))
+    # What limits v_err: (1) the measurement itself — the flow's last-pass vertex motion, mapped
+    # by 𝓜, at the same vertices; (2) the span — the best per-frame (unbounded) least-squares fit
+    # of the 36 shape keys' visible motion to the true motion, the floor of any estimate U a.
+    v_meas = float("nan")
+    if "measured" in out:
+        mi = np.asarray(out["measured_idx"])
+        sel = seen[mi]
+        e_meas = (out["measured"][:, sel] - truth_v[:, mi[sel]])
+        ok = np.isfinite(e_meas).all((1, 2))
+        if ok.any():
+            v_meas = float(np.sqrt((e_meas[ok] ** 2).sum(-1).mean()))
+    Uv = np.einsum("ij,njk->nik", tracker.L, tracker.rm.U.reshape(-1, 3, tracker.rm.U.shape[1])[:, :2])[seen]
+    Uv = Uv.reshape(-1, Uv.shape[-1])
+    tv = truth_v[:, seen].reshape(T, -1).T
+    span_res = Uv @ np.linalg.lstsq(Uv, tv, rcond=None)[0] - tv
+    v_span = float(np.sqrt((span_res ** 2).sum(0).sum() / (T * seen.sum())))
     # Pose.
     # Truth poses are about the generating mesh's fixed-node centroid; re-express them about the
     # analyser's (DESIGN.md's centre): t' = t + (I − A)(c − c_gen).
@@ -439,15 +463,15 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     # estimator using this muscle set could beat.
     from .estimation import box_least_squares
     apex = int(np.argmax(np.abs(clip.actuations).sum(1)))
-    A = np.einsum("ij,njk->nik", tracker.L, tracker.rm.U.reshape(-1, 3, tracker.rm.U.shape[1])[:, :2])[seen]
-    A = A.reshape(-1, A.shape[-1])
+    A = Uv
     b = truth_v[apex, seen].ravel()
     N = A.T @ A
     a_fit = box_least_squares(N + 1e-9 * np.trace(N) / len(N) * np.eye(len(N)), A.T @ b, 0.0, 1.5)
     g_fit = G @ a_fit
     g_apex = np.abs(gt[apex]).max()
     fit_leak = float(max([abs(g_fit[g]) for g in range(G.shape[0]) if not active[g]] or [0.0]) / max(g_apex, 1e-9))
-    res = dict(lm_rms=lm_rms, lm_modal_rms=lm_modal_rms, lm_motion_rms=lm_motion_rms, fit_leak=fit_leak, v_rms=v_err, v_motion_rms=v_motion,
+    res = dict(lm_rms=lm_rms, lm_modal_rms=lm_modal_rms, lm_motion_rms=lm_motion_rms, fit_leak=fit_leak,
+               v_rms=v_err, v_motion_rms=v_motion, v_measured_rms=v_meas, v_span_rms=v_span,
                pose_t=pose_t, pose_r=pose_r, pose_s=pose_s, r=r, leak=leak,
                frames_failed=int((~out["success"]).sum()), clipped=int(tracker.clipped_count))
     left = [j for j, a in enumerate(ACTUATORS) if a.side == "l"]

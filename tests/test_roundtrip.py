@@ -40,6 +40,10 @@ def test_perturbed_smile_round_trip(tmp_path):
     assert s["r"][1] >= 0.9
     # The jaw did not move.
     assert s["leak"][6] <= 0.15
+    # No inverse crime: the true motion is outside the analyser's shape keys' span (the best fit
+    # of U a to it leaves a tenth of a pixel), and the flow's own measurement is finite.
+    assert s["v_span_rms"] > 0.1, s["v_span_rms"]
+    assert np.isfinite(s["v_measured_rms"]) and s["v_measured_rms"] < 1.0
 
 
 @pytest.mark.slow
@@ -58,6 +62,8 @@ def test_same_model_smile_has_no_crosstalk_into_inactive_groups(tmp_path):
     assert s["frames_failed"] == 0
     assert max(s["leak"].values()) <= 0.15, s["leak"]
     assert all(v >= 0.9 for v in s["r"].values()), s["r"]
+    # The clip is in the analyser's span (only the dynamics' transient is not static U a).
+    assert s["v_span_rms"] < 0.05, s["v_span_rms"]
     assert s["lm_rms"] <= s["lm_goal"], s
 
 
