@@ -125,10 +125,10 @@ def main(argv=None) -> int:
         "shape keys `U a`; *exact-fit leak* = the largest inactive group of the best bounded fit of the 36 "
         "shape keys to the true apex motion (no flow, no noise) — the identifiability limit of the muscle set; "
         "what limits *vertices*: *measured* = the flow's own last-pass vertex motion (mapped by 𝓜) at the same "
-        "vertices, *span floor* = the best unbounded per-frame fit of the 36 shape keys to the true motion "
-        "(no estimate `U a` can do better).",
+        "vertices; *span floor* = the best per-frame fit of the 36 shape keys to the true motion, with any "
+        "actuations / with actuations in the feed-forward's bounds [0, 1.5] (no estimate `U a` can do better).",
         "",
-        "| case | clip by | landmarks px (goal) | Ψq̂ lm | vertices px (goal) | measured / span floor | "
+        "| case | clip by | landmarks px (goal) | Ψq̂ lm | vertices px (goal) | measured / span floor (any a / bounded a) | "
         "pose px / ° / % | r active groups | inactive peak / top | exact-fit leak | R/L | failed |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -138,7 +138,7 @@ def main(argv=None) -> int:
         lines.append(
             f"| {s['case']} | {s['kind']} | {s['lm_rms']:.2f} ({s['lm_goal']:.2f}) {y(o['lm'])} | "
             f"{s['lm_modal_rms']:.2f} | {s['v_rms']:.2f} ({s['v_goal']:.2f}) {y(o['v'])} | "
-            f"{s['v_measured_rms']:.2f} / {s['v_span_rms']:.2f} | "
+            f"{s['v_measured_rms']:.2f} / {s['v_span_rms']:.2f} / {s['v_span_bounded_rms']:.2f} | "
             f"{s['pose_t']:.2f} / {s['pose_r']:.2f} / {s['pose_s']:.2f} {y(o['pose'])} | "
             f"{_fmt_groups(s['r'])} {y(o['r'])} | {_fmt_groups(s['leak'])} {y(o['leak'])} | "
             f"{s['fit_leak']:.2f} | {lr} | {s['frames_failed']} |")

@@ -417,8 +417,9 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     v_err = float(np.sqrt(((est_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
     v_motion = float(np.sqrt((truth_v[:, seen] ** 2).sum(-1).mean()))
     # What limits v_err: (1) the measurement itself — the flow's last-pass vertex motion, mapped
-    # by 𝓜, at the same vertices; (2) the span — the best per-frame (unbounded) least-squares fit
-    # of the 36 shape keys' visible motion to the true motion, the floor of any estimate U a.
+    # by 𝓜, at the same vertices; (2) the span — the best per-frame least-squares fit of the 36
+    # shape keys' visible motion to the true motion, the floor of any estimate U a: with any a,
+    # and with a in the feed-forward's bounds (muscles pull: a ≥ 0).
     v_meas = float("nan")
     if "measured" in out:
         mi = np.asarray(out["measured_idx"])
@@ -432,6 +433,12 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     tv = truth_v[:, seen].reshape(T, -1).T
     span_res = Uv @ np.linalg.lstsq(Uv, tv, rcond=None)[0] - tv
     v_span = float(np.sqrt((span_res ** 2).sum(0).sum() / (T * seen.sum())))
+    from .estimation import box_least_squares
+    lo, hi = tracker.est.o.feedforward_bounds or (-np.inf, np.inf)
+    NU = Uv.T @ Uv
+    NU += 1e-9 * np.trace(NU) / len(NU) * np.eye(len(NU))
+    a_b = np.array([box_least_squares(NU, Uv.T @ tv[:, i], lo, hi) for i in range(T)]).T
+    v_span_bounded = float(np.sqrt(((Uv @ a_b - tv) ** 2).sum() / (T * seen.sum())))
     # Pose.
     # Truth poses are about the generating mesh's fixed-node centroid; re-express them about the
     # analyser's (DESIGN.md's centre): t' = t + (I − A)(c − c_gen).
@@ -461,7 +468,6 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     # The identifiability limit: the best bounded static fit of the analyser's 36 shape keys to the
     # *true* image motion at the apex (no flow, no noise) — its inactive-group peak is what no
     # estimator using this muscle set could beat.
-    from .estimation import box_least_squares
     apex = int(np.argmax(np.abs(clip.actuations).sum(1)))
     A = Uv
     b = truth_v[apex, seen].ravel()
@@ -472,6 +478,7 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     fit_leak = float(max([abs(g_fit[g]) for g in range(G.shape[0]) if not active[g]] or [0.0]) / max(g_apex, 1e-9))
     res = dict(lm_rms=lm_rms, lm_modal_rms=lm_modal_rms, lm_motion_rms=lm_motion_rms, fit_leak=fit_leak,
                v_rms=v_err, v_motion_rms=v_motion, v_measured_rms=v_meas, v_span_rms=v_span,
+               v_span_bounded_rms=v_span_bounded,
                pose_t=pose_t, pose_r=pose_r, pose_s=pose_s, r=r, leak=leak,
                frames_failed=int((~out["success"]).sum()), clipped=int(tracker.clipped_count))
     left = [j for j, a in enumerate(ACTUATORS) if a.side == "l"]
