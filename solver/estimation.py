@@ -684,6 +684,8 @@ class TrackerOptions:
     confidence_threshold: float = 0.45  # below: the frame is not used (estimate holds)
     lost_after: int = 2                 # consecutive low-confidence frames before searching
     search_threshold: float = 0.6       # NCC score that counts as "found"
+    search_on_failure: bool = True      # a failed frame searches at once and, when the face is
+    search_min_shift_px: float = 3.0    # ... this far from where it was expected, measures again
     ncc_range: tuple = (0.4, 0.8)       # synthesised-vs-frame correlation mapped to [0, 1] confidence
     warp_iterations: int = 3            # fixed-point iterations inverting the synthesis warp
     sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
@@ -694,6 +696,13 @@ class TrackerOptions:
     feedforward_on: str = "measured"    # "measured" vertices or "all" vertices for a_ff's fit
     iterations: int = 2                 # at most this many analysis-by-synthesis passes per frame
     iteration_tol_px: float = 0.1       # ... stopping when a pass moves the estimate less (RMS px)
+    # The head pose the first pass starts from: the last pose advanced by its last frame-to-frame
+    # change (constant velocity), so the flow measures the head's acceleration, not its speed.
+    # It engages from pose_prediction_px of translation a frame, fully at twice that: slower heads
+    # are within the flow's reach anyway, and there a prediction would only carry the pose's noise
+    # into the next start (one pass: the smile's crosstalk 0.03 → 0.16 on the round trip).
+    pose_prediction: bool = True
+    pose_prediction_px: float = 1.5
     estimator: EstimatorOptions = field(default_factory=EstimatorOptions)   # (or a dict of its fields)
 
 
@@ -785,6 +794,8 @@ class FaceTracker:
         self.prev_gray = None
         self._prev_disp_px = np.zeros((self.mapping.n_vertices, 2))
         self._last_gray = None
+        self._pose_step = None            # last frame-to-frame pose change (tx, ty, log s, roll)
+        self._last_ok_pose = None
 
     @property
     def clipped_count(self) -> int:
@@ -886,6 +897,19 @@ class FaceTracker:
         box = cv2.remap(self.ref, px, py, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT101)
         out[by0:by1, bx0:bx1] = np.clip(box, 0.0, 1.0, out=box)   # bicubic overshoot stays valid
         return out
+
+    def _predicted_pose(self):
+        """The first pass's head pose: the last one advanced by its last change (constant velocity)."""
+        if not self.o.pose_prediction or self._pose_step is None:
+            return self.pose
+        from dataclasses import replace
+        p, (dx, dy, dls, dr) = self.pose, self._pose_step
+        v0 = max(float(self.o.pose_prediction_px), 1e-9)
+        w = float(np.clip(np.hypot(dx, dy) / v0 - 1.0, 0.0, 1.0))
+        if w == 0.0:
+            return p
+        return replace(p, tx=p.tx + w * dx, ty=p.ty + w * dy, scale=p.scale * float(np.exp(w * dls)),
+                       roll_deg=p.roll_deg + w * dr)
 
     # -- search -------------------------------------------------------------------------------------
     def search(self, gray: np.ndarray):
@@ -1021,17 +1045,63 @@ class FaceTracker:
                 raise EstimationError(f"flow/cov must be {g.shape + (2,)}/{g.shape + (3,)}, got "
                                       f"{flow.shape}/{cov.shape}")
         self.last_flow_seconds = 0.0
-        base_pose = self.pose
+        self.last_steps_px = []           # how far each pass moved the estimate (diagnostics)
+        base_pose = self.pose if given else self._predicted_pose()
         base_disp = self._prev_disp_px if given else self._disp_px(est.x[:k])
+        a = self._analyse_frame(g, base_pose, base_disp, x_prior, P_prior, flow, cov)
+        if a["confidence"] < self.o.confidence_threshold and not given and self.o.search_on_failure:
+            # A jump the flow's pyramid cannot span (a fast head turn, a cut back to the face):
+            # look for the face by correlation at once and, if it is elsewhere, measure again
+            # from there in this same frame instead of holding for lost_after frames.
+            center, score = self.search(g)
+            if center is not None and score >= self.o.search_threshold:
+                shift = center - base_pose.apply(self.template_center)
+                if float(np.hypot(*shift)) > self.o.search_min_shift_px:
+                    first = a, est.x.copy(), est.P.copy()
+                    found = replace(base_pose, tx=base_pose.tx + shift[0], ty=base_pose.ty + shift[1])
+                    a = self._analyse_frame(g, found, base_disp, x_prior, P_prior, flow, cov)
+                    if a["confidence"] <= first[0]["confidence"]:
+                        a, est.x, est.P = first
+        new_pose, confidence, innovation = a["pose"], a["confidence"], a["innovation"]
+        success = confidence >= self.o.confidence_threshold
+        if success:
+            last = self._last_ok_pose
+            self._pose_step = None if last is None else (
+                new_pose.tx - last.tx, new_pose.ty - last.ty, float(np.log(new_pose.scale / last.scale)),
+                new_pose.roll_deg - last.roll_deg)
+            self._last_ok_pose = new_pose
+            self.pose = new_pose
+            self.low_count = 0
+            self.lost = False
+            self.info_ref = 0.95 * self.info_ref + 0.05 * a["info_total"]
+        else:
+            # Hold: undo the correction; stop the held estimate (and the head) from coasting on
+            # its velocity.
+            self._pose_step = self._last_ok_pose = None
+            est.x, est.P = x_prior, P_prior
+            est.x[k:] = 0.0
+            self.low_count += 1
+            if self.low_count >= self.o.lost_after:
+                self.lost = True
+        est.a, est._a_raw = est.control(est.x)
+        est.advance_model()
+        self._prev_disp_px = self._disp_px(est.x[:k])
+        return self._result(est.a, innovation, confidence, success)
+
+    def _analyse_frame(self, g, base_pose, base_disp, x_prior, P_prior, flow, cov) -> dict:
+        """The passes of one frame from the prior, starting at ``base_pose``/``base_disp``, and the
+        confidence of the result (``est.x, est.P`` hold the posterior)."""
+        k = self.rm.k
+        est = self.est
+        given = flow is not None
         # Iterated (Gauss–Newton) analysis by synthesis: each pass re-synthesises the placement
         # frame with the latest estimate, measures the residual flow and re-does the correction
         # from the prior (an iterated Kalman update: the information is counted once).  Strongly
         # local motions (a corrugator pulling the brows together) are under-estimated by any
         # windowed flow in one pass; the residual shrinks with every pass.
         n_pass = 1 if given else max(1, self.o.iterations)
-        self.last_steps_px = []           # how far each pass moved the estimate (diagnostics)
         for it in range(n_pass):
-            ms = self._measure(g, base_disp, base_pose, flow if given else None, cov if given else None)
+            ms = self._measure(g, base_disp, base_pose, flow, cov)
             est.x, est.P = x_prior.copy(), P_prior.copy()
             y, W3, Mlin, new_pose = ms["y"], ms["W3"], ms["Mlin"], ms["pose"]
             nu, _ = est.correct(self.Cq, y, W3)
@@ -1072,23 +1142,8 @@ class FaceTracker:
         coverage = min(1.0, info_total / max(self.info_ref, 1e-300))
         confidence = float(np.clip(inlier * np.sqrt(coverage) * photometric, 0.0, 1.0))
         innovation = float(np.sqrt(np.mean(nu_px ** 2))) if len(nu_px) else 0.0
-        success = confidence >= self.o.confidence_threshold
-        if success:
-            self.pose = new_pose
-            self.low_count = 0
-            self.lost = False
-            self.info_ref = 0.95 * self.info_ref + 0.05 * info_total
-        else:
-            # Hold: undo the correction; stop the held estimate from coasting on its velocity.
-            est.x, est.P = x_prior, P_prior
-            est.x[k:] = 0.0
-            self.low_count += 1
-            if self.low_count >= self.o.lost_after:
-                self.lost = True
-        est.a, est._a_raw = est.control(est.x)
-        est.advance_model()
-        self._prev_disp_px = self._disp_px(est.x[:k])
-        return self._result(est.a, innovation, confidence, success)
+        return {"pose": new_pose, "confidence": confidence, "innovation": innovation,
+                "info_total": info_total}
 
     def _result(self, a, innovation, confidence, success) -> FrameResult:
         n = self.mapping.n_vertices

@@ -86,6 +86,53 @@ def test_a_duplicated_placement_frame_does_not_lose_the_face(scene):
     assert abs(tx - 2.0) < 0.3 and abs(ty + 1.0) < 0.3 and abs(roll - 2.0) < 0.3
 
 
+def _shake(tr, ref, rng, frames, peak_px_per_frame, period=20):
+    """A head shake from rest, x(t) = A (1 − cos 2πt/P): returns (results, true poses)."""
+    A = peak_px_per_frame * period / (2 * np.pi)
+    c = tr.pose0.center
+    out, truth = [], []
+    for t in range(1, frames + 1):
+        p = Pose(float(A * (1 - np.cos(2 * np.pi * t / period))),
+                 float(0.3 * A * np.sin(2 * np.pi * t / period)), 1.0, 0.0, center=c)
+        out.append(tr.step(_noisy(_rigid(ref, p), rng)))
+        truth.append(p)
+    return out, truth
+
+
+def test_a_fast_head_shake_is_followed_by_predicting_the_pose(scene):
+    """20 px a frame at the shake's peak (the face is 150 px wide): beyond what the flow's pyramid
+    spans from the last pose, so the first pass starts from the pose advanced by its last change
+    (before: 21 of 40 frames of such a shake were lost)."""
+    model, physics, placement, ref = scene
+    tr = FaceTracker(model, physics, placement, ref, 30.0, iterations=1, search_on_failure=False)
+    results, truth = _shake(tr, ref, np.random.default_rng(5), 30, 20.0)
+    assert all(r.success for r in results), [round(r.confidence, 2) for r in results]
+    err = max(np.hypot(r.pose[0] - p.tx, r.pose[1] - p.ty) for r, p in zip(results, truth))
+    assert err < 0.3, err
+    # Without the prediction the same shake is lost (the test would not see a regression else).
+    tr = FaceTracker(model, physics, placement, ref, 30.0, iterations=1, search_on_failure=False,
+                     pose_prediction=False)
+    results, _ = _shake(tr, ref, np.random.default_rng(5), 30, 20.0)
+    assert sum(not r.success for r in results) >= 5
+
+
+def test_a_jump_is_found_again_in_the_same_frame(scene):
+    """A 40 px jump (a cut back to the face, a jolt of the camera): the failed frame searches by
+    correlation at once and measures again from where the face is, instead of holding."""
+    model, physics, placement, ref = scene
+    rng = np.random.default_rng(6)
+    for search in (True, False):
+        tr = FaceTracker(model, physics, placement, ref, 30.0, iterations=1, search_on_failure=search)
+        r1 = tr.step(_noisy(ref, rng))
+        r2 = tr.step(_noisy(_rigid(ref, Pose(40.0, 12.0, 1.0, 0.0, center=tr.pose0.center)), rng))
+        assert r1.success
+        if search:
+            assert r2.success, r2.confidence
+            assert abs(r2.pose[0] - 40.0) < 0.3 and abs(r2.pose[1] - 12.0) < 0.3
+        else:
+            assert not r2.success            # (the jump is beyond the flow: the search is what finds it)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["static", "noise"])
 def test_static_and_pure_noise_videos_stay_near_zero(scene, kind):
