@@ -144,6 +144,12 @@ def main(argv=None) -> int:
             f"{s['fit_leak']:.2f} | {lr} | {s['frames_failed']} |")
     if worst:
         lines += ["", f"Worst perturbed case by landmark error: **{worst[1]}**."]
+    lines += ["", "Share of the squared vertex error on the quarter of the measured vertices the flow measured "
+              "least (its own covariance, mean over the clip; a quarter would be an even spread): "
+              + ", ".join(f"{s['case']} {s['v_low_info_share']:.2f}" for s in rows if s["kind"] == "perturbed")
+              + " (perturbed); "
+              + ", ".join(f"{s['case']} {s['v_low_info_share']:.2f}" for s in rows if s["kind"] != "perturbed")
+              + " (same model)."]
     lines += ["", f"Total time {time.perf_counter() - t0:.0f} s."]
     md = "\n".join(lines)
     print(md)

@@ -1006,6 +1006,7 @@ class FaceTracker:
         # The per-vertex information the filter uses (trace, placement px⁻²): bounded by the model
         # floor, so a frame identical to the synthesis (a duplicated frame, a noise-free render)
         # cannot set an unreachable reference for the confidence's coverage.
+        self.last_measurement_info = a_ + c_  # (v,) its information (trace, px⁻²), diagnostics
         return {"y": y, "W3": W3, "Mlin": Mlin, "pose": new_pose, "photometric": photometric,
                 "info": a_ + c_}
 

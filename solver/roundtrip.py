@@ -356,11 +356,13 @@ def analyse(clip: Clip, model, physics, placement, fps: float, *, max_face_px=No
     # was given, so scores() can separate measurement error from the model's (NaN: not measured).
     measured_idx = tr.meas_idx
     measured = [np.zeros((len(measured_idx), 2))]
+    info = [np.full(len(measured_idx), np.nan)]
     for f in clip.frames[1:]:
         res.append(ws.result(tr.step(ws.frame(f))))
         qs.append(tr.est.x[:tr.rm.k].copy())     # the Kalman estimate in the reduced basis
         m_ = tr.last_measurement
         measured.append(np.full((len(measured_idx), 2), np.nan) if m_ is None else m_ / ws.s)
+        info.append(np.full(len(measured_idx), np.nan) if m_ is None else tr.last_measurement_info)
     if ws.s != 1.0:
         clipped = tr.est.clip_count
         tr = FaceTracker(model, physics, placement, clip.frames[0], fps, **tracker_options)
@@ -369,6 +371,7 @@ def analyse(clip: Clip, model, physics, placement, fps: float, *, max_face_px=No
         "q": np.array(qs),
         "measured": np.array(measured),
         "measured_idx": np.asarray(measured_idx),
+        "measured_info": np.array(info),
         "actuations": np.array([r.actuations for r in res]),
         "landmarks_px": np.array([r.landmarks_px for r in res]),
         "pose": np.array([r.pose for r in res]),
@@ -420,7 +423,7 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     # by 𝓜, at the same vertices; (2) the span — the best per-frame least-squares fit of the 36
     # shape keys' visible motion to the true motion, the floor of any estimate U a: with any a,
     # and with a in the feed-forward's bounds (muscles pull: a ≥ 0).
-    v_meas = float("nan")
+    v_meas = v_low_info_share = float("nan")
     if "measured" in out:
         mi = np.asarray(out["measured_idx"])
         sel = seen[mi]
@@ -428,6 +431,12 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
         ok = np.isfinite(e_meas).all((1, 2))
         if ok.any():
             v_meas = float(np.sqrt((e_meas[ok] ** 2).sum(-1).mean()))
+            # Where the error is: its share on the quarter of these vertices about which the
+            # flow's own covariance says it measured least (mean information over the clip).
+            info_v = np.nanmean(out["measured_info"][ok][:, sel], 0)
+            e_out = ((est_v - truth_v)[:, mi[sel]] ** 2).sum(-1).sum(0)
+            low = info_v <= np.quantile(info_v, 0.25)
+            v_low_info_share = float(e_out[low].sum() / max(e_out.sum(), 1e-300))
     Uv = np.einsum("ij,njk->nik", tracker.L, tracker.rm.U.reshape(-1, 3, tracker.rm.U.shape[1])[:, :2])[seen]
     Uv = Uv.reshape(-1, Uv.shape[-1])
     tv = truth_v[:, seen].reshape(T, -1).T
@@ -478,7 +487,7 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     fit_leak = float(max([abs(g_fit[g]) for g in range(G.shape[0]) if not active[g]] or [0.0]) / max(g_apex, 1e-9))
     res = dict(lm_rms=lm_rms, lm_modal_rms=lm_modal_rms, lm_motion_rms=lm_motion_rms, fit_leak=fit_leak,
                v_rms=v_err, v_motion_rms=v_motion, v_measured_rms=v_meas, v_span_rms=v_span,
-               v_span_bounded_rms=v_span_bounded,
+               v_span_bounded_rms=v_span_bounded, v_low_info_share=v_low_info_share,
                pose_t=pose_t, pose_r=pose_r, pose_s=pose_s, r=r, leak=leak,
                frames_failed=int((~out["success"]).sum()), clipped=int(tracker.clipped_count))
     left = [j for j, a in enumerate(ACTUATORS) if a.side == "l"]
