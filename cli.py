@@ -99,9 +99,17 @@ class _Progress:
         left = (total - done) / fps if fps > 0 else 0.0
         sys.stderr.write(f"\r{self.label}: frame {done}/{total}  {fps:6.1f} frames/s  "
                          f"{int(left // 60)}:{int(left % 60):02d} left ")
+        self._open_line = done < total
         if done >= total:
             sys.stderr.write("\n")
         sys.stderr.flush()
+
+    def finish(self) -> None:
+        """End a progress line the stream left unfinished (it stopped before the last frame)."""
+        if getattr(self, "_open_line", False):
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+            self._open_line = False
 
 
 def _targets(args, video: Path, several: bool) -> dict[str, Path]:
@@ -134,8 +142,12 @@ def convert_one(video: Path, landmarks_path: Path | None, targets: dict[str, Pat
                          f"automatically on frame {start or 0}\n")
     with outputs.OutputSet(targets) as out:
         out.check_writable()  # fail with exit 5 before the long work, not after it
-        result = pipeline.run_conversion(video, landmarks, start, end, video=info,
-                                         progress=_Progress(video.name, quiet))
+        progress = _Progress(video.name, quiet)
+        result = pipeline.run_conversion(video, landmarks, start, end, video=info, progress=progress)
+        progress.finish()
+        notice = result.early_end_notice()
+        if notice:      # (not progress: shown with --quiet too)
+            sys.stderr.write(f"{PROG}: {video.name}: {notice}\n")
         timings = result.timings
         if "blend" in targets:
             t0 = time.perf_counter()

@@ -52,7 +52,10 @@ def apply_result(context, result) -> dict:
     """Main thread: write a finished conversion into the scene (replacing an earlier one)."""
     scene = context.scene
     timings = scene_io.write_conversion(scene, result, face=scene_io.face_object(scene))
-    _reset_ui(scene, f"{len(result.frames)} frames analysed, {result.frames_failed} failed")
+    status = f"{len(result.frames)} frames analysed, {result.frames_failed} failed"
+    if result.ended_early:
+        status += f"; the video stopped decoding after frame {int(result.frames[-1])}"
+    _reset_ui(scene, status)
     return timings
 
 

@@ -127,10 +127,25 @@ class ConversionResult:
     auto_placed: bool = False
     clipped_actuations: int = 0
     quality: str = DEFAULT_QUALITY
+    requested_end: int | None = None      # the range's last frame as asked for
 
     @property
     def frames_failed(self) -> int:
         return int(np.count_nonzero(~np.asarray(self.success, dtype=bool)))
+
+    @property
+    def ended_early(self) -> bool:
+        """The stream stopped decoding before the requested end (a damaged or cut-off file, or a
+        container that claims more frames than it holds): the outputs cover what decoded."""
+        return self.requested_end is not None and int(self.frames[-1]) < self.requested_end
+
+    def early_end_notice(self) -> str | None:
+        """One line for the user when :attr:`ended_early`, else ``None``."""
+        if not self.ended_early:
+            return None
+        return (f"the video stopped decoding after frame {int(self.frames[-1])}, short of the range's "
+                f"end {self.requested_end} (a damaged or cut-off file, or a container counting frames "
+                f"it does not hold): the outputs cover frames {int(self.frames[0])}..{int(self.frames[-1])}")
 
 
 ProgressFn = Callable[[int, int, float], None]
@@ -369,7 +384,8 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
         modal=modal[sl], displacements=displacements[sl], landmarks_px=landmarks_px[sl],
         pose=pose[sl], innovation=innovation[sl], confidence=confidence[sl], success=success[sl],
         placement=placement, model=model, physics=physics, landmarks=landmarks, timings=timings,
-        auto_placed=auto, clipped_actuations=int(getattr(tracker, "clipped_count", 0)), quality=quality)
+        auto_placed=auto, clipped_actuations=int(getattr(tracker, "clipped_count", 0)), quality=quality,
+        requested_end=int(end))
 
 
 def metadata(result: ConversionResult, *, facsplus_version: str, blender_version: str | None,

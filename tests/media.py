@@ -24,9 +24,9 @@ def textured_frames(n: int = 12, size: tuple[int, int] = (160, 120), shift: floa
     return frames
 
 
-def write_clip(path: Path, frames: list[np.ndarray], fps: float = 25.0) -> Path:
+def write_clip(path: Path, frames: list[np.ndarray], fps: float = 25.0, fourcc: str = "mp4v") -> Path:
     height, width = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (width, height))
     assert writer.isOpened()
     for f in frames:
         writer.write(f)

@@ -110,6 +110,30 @@ def test_range_and_start_rules(main, smile_take, tmp_path, capfd):
     assert not (tmp_path / "e.csv").exists()
 
 
+def test_a_video_cut_off_mid_stream_says_what_it_covers(main, smile_take, tmp_path, capfd):
+    """A recording cut off mid-stream (its header still counts every frame; an AVI's frames
+    decode until the data ends): the outputs cover what decoded and one line says so."""
+    from media import truncated_copy
+    from solver.outputs import read_csv
+
+    _, landmarks, clip = smile_take
+    whole = write_clip(tmp_path / "whole.avi", [cv2.cvtColor(f, cv2.COLOR_GRAY2BGR) for f in clip.frames],
+                       FPS, fourcc="MJPG")
+    cut = truncated_copy(whole, tmp_path / "cut.avi", 0.6)
+    decoded = sum(1 for _ in read_frames(cut))
+    assert 2 <= decoded < N_FRAMES
+    csv = tmp_path / "cut.csv"
+    code = main(["convert", str(cut), "--landmarks", str(landmarks), "--csv", str(csv), "--quiet"])
+    _, err = capfd.readouterr()
+    assert code == 0, err
+    np.testing.assert_array_equal(read_csv(csv)["frame"], np.arange(decoded))
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and f"after frame {decoded - 1}" in lines[0] and "cut.avi" in lines[0], err
+    # a whole file says nothing
+    code = main(["convert", str(whole), "--landmarks", str(landmarks), "--csv", str(csv), "--quiet"])
+    assert code == 0 and capfd.readouterr()[1] == ""
+
+
 def test_quality_presets_from_the_environment(main, smile_take, tmp_path, capfd, monkeypatch):
     video, landmarks, _ = smile_take
     from solver.outputs import read_csv
