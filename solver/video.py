@@ -69,6 +69,10 @@ def _open(path: str) -> cv2.VideoCapture:
     if not cap.isOpened():
         cap.release()
         raise VideoError(f"not a readable video: {path}")
+    # A phone's portrait take is stored landscape with a rotation in its metadata.  Blender shows
+    # it rotated, so the frames (and the size the probe reports) must be too, or landmarks placed
+    # on the clip in Blender would not match the frames analysed.
+    cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)
     return cap
 
 

@@ -38,3 +38,17 @@ def truncated_copy(src: Path, dst: Path, fraction: float = 0.5) -> Path:
     data = src.read_bytes()
     dst.write_bytes(data[: int(len(data) * fraction)])
     return dst
+
+
+def rotated_copy(src: Path, dst: Path) -> Path:
+    """``src`` (an mp4 with one track, as ``write_clip`` makes) with a 90° display rotation in its
+    track header, as a phone records a portrait take: the stored frames stay landscape."""
+    import struct
+
+    data = bytearray(src.read_bytes())
+    i = data.find(b"tkhd")
+    assert i > 0 and data[i + 4] == 0, "expects a version-0 track header"
+    m = i + 4 + 40          # version/flags, times, track id, duration, layer, group, volume
+    data[m:m + 36] = struct.pack(">9i", 0, 0x00010000, 0, -0x00010000, 0, 0, 0, 0, 0x40000000)
+    dst.write_bytes(bytes(data))
+    return dst

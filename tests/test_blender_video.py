@@ -226,6 +226,30 @@ def test_each_import_is_one_undo_step(empty_scene, addon, media_dir):
     assert sio.scene_state() == empty
 
 
+def test_portrait_take_imports_as_blender_shows_it(empty_scene, addon, media_dir, tmp_path):
+    """A take with a 90° display rotation (a phone's portrait video): Blender's clip, the scene's
+    size and the frames the analysis decodes all agree, and the pixels match Blender's decoder."""
+    import bpy
+
+    from solver.video import read_frames
+
+    rot = media.rotated_copy(media_dir / "face.mp4", tmp_path / "portrait.mp4")
+    assert bpy.ops.facsplus.import_video(filepath=str(rot)) == {'FINISHED'}
+    sc = bpy.context.scene
+    clip = scene_io(addon).tagged("clip", "movieclips")[0]
+    assert tuple(clip.size) == (H, W)
+    assert (sc.render.resolution_x, sc.render.resolution_y) == (H, W)
+    rec = scene_io(addon).video_record(sc)
+    assert (rec["width"], rec["height"]) == (H, W)
+    img = bpy.data.images.load(str(rot))        # Blender's own decode of the first frame
+    w, h = img.size
+    blender = np.array(img.pixels[:], np.float32).reshape(h, w, 4)[::-1, :, :3] * 255
+    bpy.data.images.remove(img)
+    ours = next(read_frames(rot))[2][:, :, ::-1].astype(np.float32)
+    assert ours.shape == blender.shape == (W, H, 3) and clip.frame_duration == N
+    assert np.abs(ours - blender).mean() < 4.0
+
+
 def test_scene_frame_shows_video_frame_minus_one(empty_scene, addon, tmp_path):
     """DESIGN.md's frame mapping end to end: Blender's own decoder, rendering the movie strip at
     scene frame f, shows the frame OpenCV numbers f - 1 (a moving bar encodes the index)."""

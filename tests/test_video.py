@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from media import textured_frames, truncated_copy, write_clip
+from media import rotated_copy, textured_frames, truncated_copy, write_clip
 from solver.video import VideoError, probe_video, read_frames
 
 
@@ -20,6 +20,19 @@ def test_read_frames_indices_and_timestamps(clip):
     assert [i for i, _, _ in got] == [3, 4, 5, 6, 7]
     np.testing.assert_allclose([t for _, t, _ in got], np.arange(3, 8) / 25.0, atol=1e-6)
     assert got[0][2].shape == (120, 160, 3)
+
+
+def test_portrait_take_with_rotation_metadata_decodes_upright(clip, tmp_path):
+    """A phone stores a portrait take landscape plus a display rotation; Blender shows it rotated,
+    so the probe's size and the frames are rotated too (landmarks placed on the clip match)."""
+    rot = rotated_copy(clip, tmp_path / "portrait.mp4")
+    info = probe_video(rot)
+    assert (info.width, info.height, info.frames) == (120, 160, 12)
+    stored = [f for _, _, f in read_frames(clip)]
+    shown = [f for _, _, f in read_frames(rot)]
+    assert shown[0].shape == (160, 120, 3)
+    err = [np.abs(shown[3].astype(int) - np.rot90(stored[3], k).astype(int)).mean() for k in (1, -1)]
+    assert min(err) < 1.0 and max(err) > 10.0, err     # one of the two rotations, exactly
 
 
 def test_read_frames_matches_sequential_decode(clip):
