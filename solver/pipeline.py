@@ -113,7 +113,6 @@ class ConversionResult:
     timestamps: np.ndarray
     actuations: np.ndarray
     modal: np.ndarray
-    displacements: np.ndarray
     landmarks_px: np.ndarray
     pose: np.ndarray
     innovation: np.ndarray
@@ -128,6 +127,21 @@ class ConversionResult:
     clipped_actuations: int = 0
     quality: str = DEFAULT_QUALITY
     requested_end: int | None = None      # the range's last frame as asked for
+    # (T, n, 3) mm as read from a result file; a conversion keeps none (see displacements)
+    stored_displacements: np.ndarray | None = None
+
+    @property
+    def displacements(self) -> np.ndarray | None:
+        """(T, n, 3) mm vertex displacements: the tracker's are exactly ``U a`` (the static
+        responses the shape keys hold), so a conversion derives them from the actuations on
+        demand instead of keeping 15 kB a frame (1.6 GB for an hour of video) it rarely needs."""
+        if self.stored_displacements is not None:
+            return self.stored_displacements
+        if self.physics is None:
+            return None
+        a = np.asarray(self.actuations, dtype=np.float32)
+        U = np.asarray(self.physics.U, dtype=np.float32)
+        return (a @ U.T).reshape(len(a), -1, 3)
 
     @property
     def frames_failed(self) -> int:
@@ -307,12 +321,10 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
 
     n_total = end - start + 1
     k = physics.modes.shape[1]
-    n_vertices = model.vertices.shape[0]
     frames = np.empty(n_total, np.int64)
     timestamps = np.empty(n_total)
     actuations = np.zeros((n_total, N_ACTUATORS), np.float32)
     modal = np.zeros((n_total, k), np.float32)
-    displacements = np.zeros((n_total, n_vertices, 3), np.float32)
     landmarks_px = np.zeros((n_total, len(LANDMARK_NAMES), 2), np.float32)
     pose = np.zeros((n_total, 4), np.float64)
     innovation = np.zeros(n_total, np.float32)
@@ -361,7 +373,6 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
             else:
                 actuations[row] = result.actuations
                 modal[row] = result.modal
-                displacements[row] = result.displacements
                 landmarks_px[row] = result.landmarks_px
                 pose[row] = result.pose
                 innovation[row] = result.innovation
@@ -381,7 +392,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
     timings["total"] = time.perf_counter() - t_total
     return ConversionResult(
         video=video, frames=frames[sl], timestamps=timestamps[sl], actuations=actuations[sl],
-        modal=modal[sl], displacements=displacements[sl], landmarks_px=landmarks_px[sl],
+        modal=modal[sl], landmarks_px=landmarks_px[sl],
         pose=pose[sl], innovation=innovation[sl], confidence=confidence[sl], success=success[sl],
         placement=placement, model=model, physics=physics, landmarks=landmarks, timings=timings,
         auto_placed=auto, clipped_actuations=int(getattr(tracker, "clipped_count", 0)), quality=quality,
@@ -451,6 +462,7 @@ def load_result(path, image_size=None) -> ConversionResult:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["metadata_json"]))
                 arrays = {k: z[k] for k in RESULT_ARRAYS}
+                arrays["stored_displacements"] = arrays.pop("displacements")
                 if meta.get("model_hash") not in (None, model.hash()):
                     raise ResultFileError(f"{os.path.basename(path)} was made with another face model "
                                           f"(model_hash {str(meta.get('model_hash'))[:12]}...)")
@@ -477,7 +489,6 @@ def load_result(path, image_size=None) -> ConversionResult:
         video=VideoInfo(path="", width=width, height=height, fps=0.0, frames=T),
         frames=cols["frame"].astype(np.int64), timestamps=cols["timestamp"],
         actuations=acts.astype(np.float32), modal=np.zeros((T, physics.modes.shape[1]), np.float32),
-        displacements=(acts @ physics.U.T).reshape(T, n, 3).astype(np.float32),
         landmarks_px=lms.astype(np.float32), pose=pose, innovation=np.zeros(T, np.float32),
         confidence=cols["confidence"].astype(np.float32), success=cols["success"].astype(bool),
         model=model, physics=physics)

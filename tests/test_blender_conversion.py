@@ -93,7 +93,7 @@ def synthetic_result(model, physics, clip, *, seed=0, first=4, last=N_FRAMES - 1
     return ConversionResult(
         video=info, frames=frames, timestamps=frames / FPS, actuations=actuations.astype(np.float32),
         modal=np.zeros((T, physics.modes.shape[1]), np.float32),
-        displacements=(actuations @ physics.U.T).reshape(T, n, 3).astype(np.float32),
+        stored_displacements=(actuations @ physics.U.T).reshape(T, n, 3).astype(np.float32),
         landmarks_px=lm.astype(np.float32), pose=pose, innovation=np.zeros(T, np.float32),
         confidence=np.ones(T, np.float32), success=np.ones(T, bool), placement=placement,
         model=model, physics=physics)
