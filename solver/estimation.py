@@ -687,7 +687,14 @@ class TrackerOptions:
     search_on_failure: bool = True      # a failed frame searches at once and, when the face is
     search_min_shift_px: float = 3.0    # ... this far from where it was expected, measures again
     ncc_range: tuple = (0.4, 0.8)       # synthesised-vs-frame correlation mapped to [0, 1] confidence
-    warp_iterations: int = 3            # fixed-point iterations inverting the synthesis warp
+    # Fixed-point iterations inverting the synthesis warp.  They converge where the displacement
+    # is compressed (|∇D| < 1; anger's squeezed lids need about six) but not where it stretches
+    # more than 2× (the skin above a lid under a lifted brow).  Newton steps on D's Jacobian, kept
+    # per node where they did better, were measured (accurate, six iterations first): raise_brow
+    # 0.43 → 0.39 px but the combination 0.37 → 0.41 and the left-only smile's crosstalk 0.53 →
+    # 0.50 — no net gain, not taken.  `accurate` uses 6 (anger 0.58 → 0.35 px, same model 0.41 →
+    # 0.26); `fast` keeps 3 (with one pass, 6 changed anger by 0.04 and cost raise_brow 0.06).
+    warp_iterations: int = 3
     sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
     warp_step: int = 2                  # grid spacing (px) of the synthesis warp's fixed point
     model_sigma_px: float = 0.25        # floor of the vertex measurement s.d. (model error), px

@@ -47,7 +47,7 @@ class QualityError(ValueError):
 #: (narrow window: smile's cheek & chin crosstalk 0.03 → 0.17; the orbicularis oculi's shared
 #: prior alone: eyes & brows r 0.94 → 0.89 on four rows).
 QUALITY_PRESETS = {
-    "accurate": {"iterations": 2, "max_face_px": 320.0,
+    "accurate": {"iterations": 2, "max_face_px": 320.0, "warp_iterations": 6,
                  "flow_options": {"edge": None, "sigma": (5.0, 7.0)},
                  "estimator": {"sparsity_groups": MUSCLE_PARTS, "sparsity_group_share": 0.5}},
     "fast": {"iterations": 1, "max_face_px": 200.0},

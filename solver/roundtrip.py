@@ -240,22 +240,66 @@ def dense_fields(placement, model, disp_mm: np.ndarray, box) -> np.ndarray:
     return out
 
 
-def warp_frame(ref: np.ndarray, field: np.ndarray, box, pose, iterations: int = 6) -> np.ndarray:
+def invert_displacement(field: np.ndarray, origin, q: np.ndarray, iterations: int = 8,
+                        max_step_px: float = 3.0, fixed_point_iterations: int = 30) -> np.ndarray:
+    """``p`` with ``p + D(p) = q`` for a displacement image ``D`` (h, w, 2) whose pixel (0, 0) sits
+    at ``origin``; ``q`` (…, 2) float32/64 points.
+
+    Newton's method on the field's own Jacobian (central differences, sampled bilinearly with
+    it), after fixed-point steps.  The plain fixed-point iteration ``p ← q − D(p)`` converges
+    only where the field's gradient is below 1: a brow lifted 8 px over the still upper lid
+    stretches the skin between them 2.6 times, and there it never converged (residuals up to
+    16 px), so the frame did not show the motion it was labelled with.  Steps are capped at
+    ``max_step_px`` to stay stable across the field's rim.
+    """
+    import cv2
+    f32 = np.ascontiguousarray(field, dtype=np.float32)
+    # [dDx/dx, dDy/dx, dDx/dy, dDy/dy]
+    G = np.concatenate([np.gradient(f32, axis=1), np.gradient(f32, axis=0)], -1)
+    ox, oy = float(origin[0]), float(origin[1])
+
+    def at(img, p):
+        return cv2.remap(img, (p[..., 0] - ox).astype(np.float32), (p[..., 1] - oy).astype(np.float32),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    q = np.asarray(q, dtype=np.float64)
+
+    def residual(p):
+        return np.hypot(*(p + at(f32, p) - q).transpose(2, 0, 1))
+
+    # Fixed point first (it converges wherever |∇D| < 1, and never strays), then Newton from it;
+    # each pixel keeps whichever leaves the smaller residual (Newton can stray where D jumps).
+    p_fixed = q.copy()
+    for _ in range(fixed_point_iterations):
+        p_fixed = q - at(f32, p_fixed)
+    p = p_fixed.copy()
+    for _ in range(iterations):
+        d, g = at(f32, p), at(G, p)
+        rx, ry = p[..., 0] + d[..., 0] - q[..., 0], p[..., 1] + d[..., 1] - q[..., 1]
+        a, b, c, e = 1.0 + g[..., 0], g[..., 2], g[..., 1], 1.0 + g[..., 3]     # J = [[a, b], [c, e]]
+        det = a * e - b * c
+        det = np.where(np.abs(det) < 1e-3, np.copysign(1e-3, det), det)
+        sx, sy = (e * rx - b * ry) / det, (a * ry - c * rx) / det
+        n = np.hypot(sx, sy)
+        k = np.minimum(1.0, max_step_px / np.maximum(n, 1e-12))
+        p = p - np.stack([sx * k, sy * k], -1)
+    better = residual(p) < residual(p_fixed)
+    return np.where(better[..., None], p, p_fixed)
+
+
+def warp_frame(ref: np.ndarray, field: np.ndarray, box, pose, iterations: int = 8) -> np.ndarray:
     """Frame = ref warped by the non-rigid ``field`` (placement px over ``box``) then ``pose``.
 
     Backward map: for each output pixel x, ``q = pose⁻¹(x)`` and ``p + D(p) = q`` solved by
-    fixed-point iteration, so the forward motion is exactly ``p ↦ pose(p + D(p))``.
+    :func:`invert_displacement`, so the forward motion is ``p ↦ pose(p + D(p))``: on the round
+    trip's clips to 0.007 px on average and 0.3 px at worst, except where the map folds over (the
+    parting lips under a jaw drop: a few hundred pixels inside the mouth, which has no inverse).
     """
     import cv2
     h, w = ref.shape
-    x0, y0 = box[0], box[1]
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
     q = pose.inverse_apply(np.stack([xs, ys], -1))
-    p = q.copy()
-    for _ in range(iterations):
-        d = cv2.remap(field, (p[..., 0] - x0).astype(np.float32), (p[..., 1] - y0).astype(np.float32),
-                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        p = q - d
+    p = invert_displacement(field, (box[0], box[1]), q, iterations)
     return cv2.remap(ref.astype(np.float32), p[..., 0].astype(np.float32), p[..., 1].astype(np.float32),
                      cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT101)
 
