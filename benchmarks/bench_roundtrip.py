@@ -143,7 +143,7 @@ def main(argv=None) -> int:
             f"{_fmt_groups(s['r'])} {y(o['r'])} | {_fmt_groups(s['leak'])} {y(o['leak'])} | "
             f"{s['fit_leak']:.2f} | {lr} | {s['frames_failed']} |")
     if worst:
-        lines += ["", f"Worst perturbed case by landmark error: **{worst[1]}**."]
+        lines += ["", f"Worst perturbed case by landmark error against its goal: **{worst[1]}**."]
     lines += ["", "Share of the squared vertex error on the quarter of the measured vertices the flow measured "
               "least (its own covariance, mean over the clip; a quarter would be an even spread): "
               + ", ".join(f"{s['case']} {s['v_low_info_share']:.2f}" for s in rows if s["kind"] == "perturbed")
