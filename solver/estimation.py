@@ -691,9 +691,10 @@ class TrackerOptions:
     # is compressed (|∇D| < 1; anger's squeezed lids need about six) but not where it stretches
     # more than 2× (the skin above a lid under a lifted brow).  Newton steps on D's Jacobian, kept
     # per node where they did better, were measured (accurate, six iterations first): raise_brow
-    # 0.43 → 0.39 px but the combination 0.37 → 0.41 and the left-only smile's crosstalk 0.53 →
-    # 0.50 — no net gain, not taken.  `accurate` uses 6 (anger 0.58 → 0.35 px, same model 0.41 →
-    # 0.26); `fast` keeps 3 (with one pass, 6 changed anger by 0.04 and cost raise_brow 0.06).
+    # 0.43 → 0.39 px and the left-only smile's crosstalk 0.53 → 0.50, but the combination 0.37 →
+    # 0.41 and anger 0.35 → 0.37 — no clear gain for the extra code, not taken.  `accurate` uses 6
+    # (anger 0.58 → 0.35 px, same model 0.41 → 0.26); `fast` keeps 3 (with one pass, 6 changed
+    # anger by 0.04 and cost raise_brow 0.06).
     warp_iterations: int = 3
     sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
     warp_step: int = 2                  # grid spacing (px) of the synthesis warp's fixed point
