@@ -299,7 +299,13 @@ def warp_frame(ref: np.ndarray, field: np.ndarray, box, pose, iterations: int = 
     h, w = ref.shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
     q = pose.inverse_apply(np.stack([xs, ys], -1))
-    p = invert_displacement(field, (box[0], box[1]), q, iterations)
+    p = q.copy()      # outside the field's box D = 0, so p = q; invert only the rows/columns over it
+    x0, y0, x1, y1 = box
+    over = (q[..., 0] > x0 - 1) & (q[..., 0] < x1) & (q[..., 1] > y0 - 1) & (q[..., 1] < y1)
+    if over.any():
+        rows, cols = np.flatnonzero(over.any(1)), np.flatnonzero(over.any(0))
+        r, c = slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+        p[r, c] = invert_displacement(field, (x0, y0), q[r, c], iterations)
     return cv2.remap(ref.astype(np.float32), p[..., 0].astype(np.float32), p[..., 1].astype(np.float32),
                      cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT101)
 
