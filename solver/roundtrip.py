@@ -528,10 +528,7 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     # *true* image motion at the apex (no flow, no noise) — its inactive-group peak is what no
     # estimator using this muscle set could beat.
     apex = int(np.argmax(np.abs(clip.actuations).sum(1)))
-    A = Uv
-    b = truth_v[apex, seen].ravel()
-    N = A.T @ A
-    a_fit = box_least_squares(N + 1e-9 * np.trace(N) / len(N) * np.eye(len(N)), A.T @ b, 0.0, 1.5)
+    a_fit = a_b[:, apex]               # (the bounded per-frame fit above, at the apex)
     g_fit = G @ a_fit
     g_apex = np.abs(gt[apex]).max()
     fit_leak = float(max([abs(g_fit[g]) for g in range(G.shape[0]) if not active[g]] or [0.0]) / max(g_apex, 1e-9))
