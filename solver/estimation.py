@@ -1014,9 +1014,10 @@ class FaceTracker:
         # The per-vertex information the filter uses (trace, placement px⁻²): bounded by the model
         # floor, so a frame identical to the synthesis (a duplicated frame, a noise-free render)
         # cannot set an unreachable reference for the confidence's coverage.
-        self.last_measurement_info = a_ + c_  # (v,) its information (trace, px⁻²), diagnostics
+        info = a_ + c_
+        self.last_measurement_info = info     # (v,) its information (trace, px⁻²), diagnostics
         return {"y": y, "W3": W3, "Mlin": Mlin, "pose": new_pose, "photometric": photometric,
-                "info": a_ + c_}
+                "info": info}
 
     def step(self, gray, flow=None, cov=None) -> FrameResult:
         """Analyse the next frame (Figure 5-11: predict, measure through 𝓜, correct, control)."""
