@@ -919,6 +919,13 @@ class FaceTracker:
         return replace(p, tx=p.tx + w * dx, ty=p.ty + w * dy, scale=p.scale * float(np.exp(w * dls)),
                        roll_deg=p.roll_deg + w * dr)
 
+    def _pose_at(self, pose, center):
+        """``pose`` translated so the placement patch's centre lands on ``center`` (a search's
+        find), and how far that moved it (px)."""
+        from dataclasses import replace
+        shift = np.asarray(center, dtype=np.float64) - pose.apply(self.template_center)
+        return replace(pose, tx=pose.tx + shift[0], ty=pose.ty + shift[1]), float(np.hypot(*shift))
+
     # -- search -------------------------------------------------------------------------------------
     def search(self, gray: np.ndarray):
         """Re-acquire the face: normalised cross-correlation with the placement-frame patch."""
@@ -1021,10 +1028,6 @@ class FaceTracker:
 
     def step(self, gray, flow=None, cov=None) -> FrameResult:
         """Analyse the next frame (Figure 5-11: predict, measure through 𝓜, correct, control)."""
-        import cv2
-        from dataclasses import replace
-        from .mapping import map_motion
-        from .pose import PoseError, fit_similarity
         g = _as_gray_float(gray, self.ref.shape)
         self._last_gray = g
         self.frames += 1
@@ -1042,8 +1045,7 @@ class FaceTracker:
                 est.a, est._a_raw = est.control(est.x)
                 est.advance_model()
                 return self._result(est.a, 0.0, 0.0, False)
-            shift = center - self.pose.apply(self.template_center)
-            self.pose = replace(self.pose, tx=self.pose.tx + shift[0], ty=self.pose.ty + shift[1])
+            self.pose, _ = self._pose_at(self.pose, center)
             est.P = est.P + 4.0 * est.Qp          # re-open the filter after the gap
         est.predict()
         x_prior, P_prior = est.x.copy(), est.P.copy()
@@ -1065,10 +1067,9 @@ class FaceTracker:
             # from there in this same frame instead of holding for lost_after frames.
             center, score = self.search(g)
             if center is not None and score >= self.o.search_threshold:
-                shift = center - base_pose.apply(self.template_center)
-                if float(np.hypot(*shift)) > self.o.search_min_shift_px:
+                found, shift_px = self._pose_at(base_pose, center)
+                if shift_px > self.o.search_min_shift_px:
                     first = a, est.x.copy(), est.P.copy()
-                    found = replace(base_pose, tx=base_pose.tx + shift[0], ty=base_pose.ty + shift[1])
                     a = self._analyse_frame(g, found, base_disp, x_prior, P_prior, flow, cov)
                     if a["confidence"] <= first[0]["confidence"]:
                         a, est.x, est.P = first
