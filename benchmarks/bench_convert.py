@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT))
 from benchmarks._report import machine_line, write_section  # noqa: E402
-from solver.pipeline import DEFAULT_QUALITY  # noqa: E402
+from solver.pipeline import DEFAULT_QUALITY, QUALITY_PRESETS  # noqa: E402
 from solver.video import probe_video, read_frames  # noqa: E402
 
 
@@ -45,6 +45,17 @@ def make_long_clip(path: Path, n_frames: int) -> int:
         vw.write(frames[i])
     vw.release()
     return len(order)
+
+
+def face_size_px(landmarks: Path) -> float:
+    """The fitted face's larger side in the clip's pixels (what ``max_face_px`` caps)."""
+    from solver.estimation import WorkingScale
+    from solver.facemodel import generic_face
+    from solver.landmarks import load_landmarks
+    from solver.placement import fit_face
+    lm = load_landmarks(landmarks)
+    placement = fit_face(generic_face(), lm.points, lm.image_size, frame=lm.frame)
+    return WorkingScale(placement, None).face_px
 
 
 def dis_medium_seconds(path: Path, threads: int) -> float:
@@ -126,6 +137,8 @@ def main(argv=None) -> int:
             r = rs[len(rs) // 2]
             r["fps_range"] = (rs[-1]["frames"] / rs[-1]["wall"], rs[0]["frames"] / rs[0]["wall"])
             rows.append((quality, threads, r, float(np.median(dis[threads]))))
+    FACE_PX = round(face_size_px(SHARED / "single_face.landmarks.json"))
+    fast_px = min(float(QUALITY_PRESETS["fast"]["max_face_px"]), FACE_PX)
     lines = [f"### End to end: `./facsplus convert` on a 640×360 clip of {n} frames "
              "(the real clip played forwards and backwards)", "", machine_line(), "",
              "| quality | threads | frames/s (wall, whole command; median, range) | peak RSS MB | decode s | flow s | estimation s "
@@ -148,9 +161,10 @@ def main(argv=None) -> int:
               "(𝓜, robust pose, Kalman/IRLS correction, LQR, outputs). Goal: ≥ 60 frames/s end to end.",
               "",
               "*quality* is `$FACSPLUS_QUALITY` (`solver.pipeline.QUALITY_PRESETS`): `fast` (the "
-              "default) runs one analysis-by-synthesis pass a frame with the face analysed at 200 px "
-              "(frames downscaled ×0.77 in the decoder thread, counted in *decode s*); `accurate` two "
-              "passes at full resolution (this clip's face is 259 px tall, under its 320 px cap).  "
+              f"default) runs one analysis-by-synthesis pass a frame with the face analysed at {fast_px:g} px "
+              f"(frames downscaled ×{fast_px / FACE_PX:.2f} in the decoder thread, counted in *decode s*); "
+              f"`accurate` two passes at full resolution (this clip's face is {FACE_PX:g} px tall, under "
+              f"its {QUALITY_PRESETS['accurate']['max_face_px']:g} px cap).  "
               "The last column is issue 6's real-footage check (≥ 5× required).",
               "", f"Load average when the runs ended: {os.getloadavg()[0]:.1f} (shared machine)."]
     md = "\n".join(lines)

@@ -676,6 +676,8 @@ class TrackerOptions:
     # raise_brow 0.39 → 0.41, combination 0.38 → 0.47, smile's crosstalk 0.03 → 0.18, anger
     # 0.88 → 0.61.  Plain windows meet more of the goals; edge-aware ones follow a small patch
     # (anger's inner brows) better.  Edge-aware windows on every level: raise_brow 0.92 (one pass).
+    # On the real clip (one pass, σ 5 finest) they tracked the laughing mouth's corners worse: 95th
+    # percentile 9.6 against 6.0 px from a Lucas–Kanade track, 78 clipped actuations against 23.
     flow_options: dict = field(default_factory=lambda: {"edge": None})
     pad: float = 0.15                   # face box padding for the flow roi (fraction of its size)
     correlation_area: float = 16.0      # px² over which flow errors are correlated (Λm inflation)
@@ -1186,6 +1188,7 @@ class WorkingScale:
         size = float((P.max(0) - P.min(0)).max())
         s = 1.0 if not max_face_px or size <= float(max_face_px) else float(max_face_px) / size
         self.s, self.o = s, 0.5 * (s - 1.0)
+        self.face_px = size               # the face's larger side in the video's pixels
         self.original = placement
         if s == 1.0:
             self.placement = placement

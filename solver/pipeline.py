@@ -31,26 +31,38 @@ class QualityError(ValueError):
 #: ``estimation.WorkingScale``).  ``fast`` (the default of ``convert`` and Analyze) runs one pass on
 #: faces of up to 200 px: the whole ``convert`` runs at over 60 frames/s on a 2-core machine.
 #: ``accurate`` adds a second pass at up to 320 px, about 2.6 times slower, for small or fast local
-#: motions (round trip anger 0.54 against 0.88 px, raise_brow vertices 0.45 against 0.56 px; figures
-#: in BENCHMARKS.md, "End to end" and "Round trip").  Below ~170 px a raised brow is lost in one
-#: pass (round trip raise_brow 0.44 px at 175 px, 0.77 px at 165 px, 0.39 px at 200 px), hence 200.
-#: ``accurate`` also narrows the finest flow level's window (σ 5 px instead of 7: the window sums
-#: of the strided finest level then span 3 instead of 5 solution-grid pixels, effective σ ≈ 4.6
-#: instead of 8 px) and lets the parts of one muscle share half of their sparsity prior
+#: motions (figures in BENCHMARKS.md, "End to end" and "Round trip").  Below ~170 px a raised brow
+#: is lost in one pass (round trip raise_brow 0.44 px at 175 px, 0.77 px at 165 px, 0.39 px at
+#: 200 px, measured with the σ 7 window), hence 200.
+#: Both narrow the finest flow level's window (σ 5 px instead of 7: the window sums of the strided
+#: finest level then span 3 instead of 5 solution-grid pixels, effective σ ≈ 4.6 instead of 8 px)
+#: and let the parts of one muscle share half of their sparsity prior
 #: (``EstimatorOptions.sparsity_groups``): the narrower window resolves the lids' and inner brows'
-#: motion (round trip anger 0.66 → 0.54 px perturbed, 0.45 → 0.32 px same model), and the shared
-#: prior keeps the orbicularis oculi's two nearly collinear parts from flipping (combination 0.36 →
-#: 0.49 px with the window alone, 0.38 with both; mean landmark RMS 0.283 → 0.261 px, vertices
-#: 0.301 → 0.277 px; smile_left's vertices 0.253 → 0.249 px meet their 0.25 px goal, none lost; on
-#: two other noise/head-motion seeds 0.277 → 0.258 and 0.289 → 0.256 px; figures in
-#: ``ModalEstimator.feedforward``).  Not in ``fast``: with one pass either change costs a goal
-#: (narrow window: smile's cheek & chin crosstalk 0.03 → 0.17; the orbicularis oculi's shared
-#: prior alone: eyes & brows r 0.94 → 0.89 on four rows).
+#: motion, and the shared prior keeps the orbicularis oculi's two nearly collinear parts from
+#: flipping under it (``accurate``, two passes: mean landmark RMS 0.283 → 0.261 px, vertices 0.301 →
+#: 0.277 px; on two other noise/head-motion seeds 0.277 → 0.258 and 0.289 → 0.256 px; figures in
+#: ``ModalEstimator.feedforward``); ``accurate`` also takes six steps to invert its synthesis warp
+#: (anger's squeezed lids).
+#: In ``fast`` (one pass; measured on the round trip's exact clips, three noise/head-motion seeds,
+#: perturbed rows) the pair took anger's landmarks from 0.88 / 0.88 / 0.90 to 0.68 / 0.63 / 0.71 px
+#: and its brows' correlation from 0.88 / 0.89 / 0.87 to 0.93 / 0.93 / 0.92 (the goal is 0.9),
+#: lowered the other cases' landmarks and vertices, or moved them by at most 0.01 px, but for the
+#: combination's landmarks (0.39 → 0.42, 0.40 → 0.41, 0.40 → 0.41 px); smile's cheek & chin
+#: crosstalk rose on two seeds (0.03 → 0.17, 0.05 → 0.17; 0.06 → 0.03 on the third): with a sharper
+#: measurement the fit moves towards the exact fit's 0.45 (the buccinator imitating a moved
+#: zygomatic).  Time a frame: about 2 % more (the narrower window's noisier flow takes more robust
+#: re-weighting passes).  The real clip's mouth corners against a
+#: Lucas–Kanade track (``scripts/real_footage_check.py``): mean 3.84 → 3.78 px, 95th percentile
+#: 6.30 → 5.96, max 6.94 → 6.97.  The flow's edge-aware windows (``flow.DEFAULTS["edge"]``) took
+#: the round trip's anger further (0.54 px) but the real clip's corners the other way (95th
+#: percentile 9.60 px, max 11.03; 78 clipped actuations against 23), so neither preset uses them.
 QUALITY_PRESETS = {
     "accurate": {"iterations": 2, "max_face_px": 320.0, "warp_iterations": 6,
                  "flow_options": {"edge": None, "sigma": (5.0, 7.0)},
                  "estimator": {"sparsity_groups": MUSCLE_PARTS, "sparsity_group_share": 0.5}},
-    "fast": {"iterations": 1, "max_face_px": 200.0},
+    "fast": {"iterations": 1, "max_face_px": 200.0,
+             "flow_options": {"edge": None, "sigma": (5.0, 7.0)},
+             "estimator": {"sparsity_groups": MUSCLE_PARTS, "sparsity_group_share": 0.5}},
 }
 DEFAULT_QUALITY = "fast"
 #: The preset of the analysis commands (``train``, ``recognize``) unless ``$FACSPLUS_QUALITY`` says
