@@ -87,6 +87,26 @@ def test_noise_free_render_is_tracked_throughout(tmp_path):
     assert s["lm_rms"] < 0.5 * s["lm_motion_rms"], s
 
 
+
+@pytest.mark.slow
+def test_default_preset_follows_angers_small_brow_and_lid_motions(tmp_path):
+    """Anger (AU4 + AU7 + AU23) moves small patches: the inner brows together and down, the lids
+    squeezed.  The default preset (``fast``: one pass at up to 200 px) analyses it with the finest
+    flow window σ 5 px and the shared prior of a muscle's parts; with the σ 7 window and a prior per
+    part its landmarks were 0.76-0.79 px off on this clip and two other noise seeds (now 0.40-0.46)."""
+    from solver.pipeline import quality_preset
+    model = generic_face()
+    physics = face_physics(model)
+    ref = astronaut_frame()
+    placement = fit_face(model, LANDMARKS, (ref.shape[1], ref.shape[0]))
+    clip = make_clip("anger", ref, model, placement, physics, 30.0, frames=26, seed=13, workdir=tmp_path)
+    name, options = quality_preset("fast")
+    tracker, out = analyse(clip, model, physics, placement, 30.0, **options)
+    s = scores(clip, out, tracker)
+    assert s["frames_failed"] == 0
+    assert s["lm_rms"] <= 0.6, s
+    assert all(v >= 0.9 for v in s["r"].values()), s["r"]
+
 def test_generator_inverts_a_strong_stretch_exactly():
     """The clip generator's backward warp solves p + D(p) = q where the plain fixed-point
     iteration diverges: a strip lifted 8 px above a still one 3 px below it (gradient above 2 —
