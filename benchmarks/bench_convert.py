@@ -137,8 +137,8 @@ def main(argv=None) -> int:
             r = rs[len(rs) // 2]
             r["fps_range"] = (rs[-1]["frames"] / rs[-1]["wall"], rs[0]["frames"] / rs[0]["wall"])
             rows.append((quality, threads, r, float(np.median(dis[threads]))))
-    FACE_PX = round(face_size_px(SHARED / "single_face.landmarks.json"))
-    fast_px = min(float(QUALITY_PRESETS["fast"]["max_face_px"]), FACE_PX)
+    clip_face_px = round(face_size_px(SHARED / "single_face.landmarks.json"))
+    fast_px = min(float(QUALITY_PRESETS["fast"]["max_face_px"]), clip_face_px)
     lines = [f"### End to end: `./facsplus convert` on a 640×360 clip of {n} frames "
              "(the real clip played forwards and backwards)", "", machine_line(), "",
              "| quality | threads | frames/s (wall, whole command; median, range) | peak RSS MB | decode s | flow s | estimation s "
@@ -162,8 +162,8 @@ def main(argv=None) -> int:
               "",
               "*quality* is `$FACSPLUS_QUALITY` (`solver.pipeline.QUALITY_PRESETS`): `fast` (the "
               f"default) runs one analysis-by-synthesis pass a frame with the face analysed at {fast_px:g} px "
-              f"(frames downscaled ×{fast_px / FACE_PX:.2f} in the decoder thread, counted in *decode s*); "
-              f"`accurate` two passes at full resolution (this clip's face is {FACE_PX:g} px tall, under "
+              f"(frames downscaled ×{fast_px / clip_face_px:.2f} in the decoder thread, counted in *decode s*); "
+              f"`accurate` two passes at full resolution (this clip's face is {clip_face_px:g} px tall, under "
               f"its {QUALITY_PRESETS['accurate']['max_face_px']:g} px cap).  "
               "The last column is issue 6's real-footage check (≥ 5× required).",
               "", f"Load average when the runs ended: {os.getloadavg()[0]:.1f} (shared machine)."]
