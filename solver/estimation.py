@@ -695,8 +695,9 @@ class TrackerOptions:
     # per node where they did better, were measured (accurate, six iterations first): raise_brow
     # 0.43 → 0.39 px and the left-only smile's crosstalk 0.53 → 0.50, but the combination 0.37 →
     # 0.41 and anger 0.35 → 0.37 — no clear gain for the extra code, not taken.  `accurate` uses 6
-    # (anger 0.58 → 0.35 px, same model 0.41 → 0.26); `fast` keeps 3 (with one pass, 6 changed
-    # anger by 0.04 and cost raise_brow 0.06).
+    # (anger 0.58 → 0.35 px, same model 0.41 → 0.26); `fast` keeps 3 (with one pass and the σ 5
+    # window, 6 took anger 0.68 → 0.53 and the combination 0.42 → 0.38 but lost raise_brow's goal,
+    # 0.38 → 0.43, and raised the smile's crosstalk 0.17 → 0.21).
     warp_iterations: int = 3
     sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
     warp_step: int = 2                  # grid spacing (px) of the synthesis warp's fixed point
