@@ -133,14 +133,26 @@ def test_a_jump_is_found_again_in_the_same_frame(scene):
             assert not r2.success            # (the jump is beyond the flow: the search is what finds it)
 
 
+def _preset(name):
+    """FaceTracker options of a quality preset (``None``: FaceTracker's own defaults): the
+    robustness tests also run with what ``convert`` and Analyze use by default."""
+    if name is None:
+        return {}
+    from solver.pipeline import quality_preset
+    options = quality_preset(name)[1]
+    options.pop("max_face_px")          # (the astronaut's 190 px face is analysed at full size)
+    return options
+
+
 @pytest.mark.slow
+@pytest.mark.parametrize("preset", [None, "fast"])
 @pytest.mark.parametrize("kind", ["static", "noise"])
-def test_static_and_pure_noise_videos_stay_near_zero(scene, kind):
+def test_static_and_pure_noise_videos_stay_near_zero(scene, kind, preset):
     model, physics, placement, ref = scene
     rng = np.random.default_rng(2)
     first = ref if kind == "static" else rng.integers(0, 256, ref.shape, dtype=np.uint8)
     # One analysis-by-synthesis pass per frame: this test is about stability, not accuracy.
-    tr = FaceTracker(model, physics, placement, first, 30.0, iterations=1)
+    tr = FaceTracker(model, physics, placement, first, 30.0, **{**_preset(preset), "iterations": 1})
     peak = 0.0
     mean = np.zeros(36)
     for i in range(1000):
@@ -153,9 +165,10 @@ def test_static_and_pure_noise_videos_stay_near_zero(scene, kind):
     assert np.abs(mean).max() < 0.05
 
 
-def test_face_covered_for_30_frames_resumes(scene):
+@pytest.mark.parametrize("preset", [None, "fast"])
+def test_face_covered_for_30_frames_resumes(scene, preset):
     model, physics, placement, ref = scene
-    tr = FaceTracker(model, physics, placement, ref, 30.0)
+    tr = FaceTracker(model, physics, placement, ref, 30.0, **_preset(preset))
     rng = np.random.default_rng(3)
     x0, y0, x1, y1 = tr.mapping.padded_box(0.1)
     cover = rng.integers(60, 200, (y1 - y0, x1 - x0)).astype(np.uint8)
