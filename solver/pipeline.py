@@ -51,9 +51,9 @@ class QualityError(ValueError):
 #: crosstalk rose on two seeds (0.03 → 0.17, 0.05 → 0.17; 0.06 → 0.03 on the third): with a sharper
 #: measurement the fit moves towards the exact fit's 0.45 (the buccinator imitating a moved
 #: zygomatic).  Time a frame: about 2 % more (the narrower window's noisier flow takes more robust
-#: re-weighting passes).  The real clip's mouth corners against a
-#: Lucas–Kanade track (``scripts/real_footage_check.py``): mean 3.84 → 3.78 px, 95th percentile
-#: 6.30 → 5.96, max 6.94 → 6.97.  The flow's edge-aware windows (``flow.DEFAULTS["edge"]``) took
+#: re-weighting passes).  The real clip's mouth corners against a Lucas–Kanade track
+#: (``scripts/real_footage_check.py``): mean 3.84 → 3.78 px, 95th percentile 6.30 → 5.96, max
+#: 6.94 → 6.97.  The flow's edge-aware windows (``flow.DEFAULTS["edge"]``) took
 #: the round trip's anger further (0.54 px) but the real clip's corners the other way (95th
 #: percentile 9.60 px, max 11.03; 78 clipped actuations against 23), so neither preset uses them.
 QUALITY_PRESETS = {

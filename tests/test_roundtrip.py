@@ -100,7 +100,7 @@ def test_default_preset_follows_angers_small_brow_and_lid_motions(tmp_path):
     ref = astronaut_frame()
     placement = fit_face(model, LANDMARKS, (ref.shape[1], ref.shape[0]))
     clip = make_clip("anger", ref, model, placement, physics, 30.0, frames=26, seed=13, workdir=tmp_path)
-    name, options = quality_preset("fast")
+    _, options = quality_preset("fast")
     tracker, out = analyse(clip, model, physics, placement, 30.0, **options)
     s = scores(clip, out, tracker)
     assert s["frames_failed"] == 0
