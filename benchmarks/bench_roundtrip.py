@@ -6,6 +6,9 @@ with the same head motion, camera noise (σ = 2) and mp4v round trip.
 
     .venv/bin/python benchmarks/bench_roundtrip.py [--cases smile,anger] [--frames 40] [--no-write]
         [--sparsity Z]   (the feed-forward's sparsity prior z, 0 = off; default: EstimatorOptions')
+        [--noise SIGMA] [--no-codec]   (the camera: grey-level noise, mp4v round trip; printed only)
+        [--reference-flow]   (also each perturbed clip with the tracker's flow refined by OpenCV's
+                              Dual TV-L1: is our flow what limits the goals?  About 50x slower)
 """
 from __future__ import annotations
 
@@ -27,6 +30,29 @@ from solver.roundtrip import (ASTRONAUT_LANDMARKS, ASTRONAUT_SIZE, CASES, analys
                               make_clip, perturbed_face, place_face, scores)
 
 FPS = 30.0
+
+
+def reference_flow(prev, nxt, levels, *, roi=None, **options):
+    """:func:`solver.flow.estimate_flow`, then OpenCV's Dual TV-L1 from it in the box (a diagnostic).
+
+    TV-L1 is the most accurate flow of ``flowbench``'s face sets (EPE 0.06 px against our 0.09) at
+    ~150x the cost.  It has no covariance, so ours is kept: this asks what a better flow *value*
+    gives the same estimator, not how a second method weighs its own errors.
+    """
+    import cv2
+    from solver.flow import estimate_flow
+    flow, cov = estimate_flow(prev, nxt, levels, roi=roi, **options)
+    h, w = prev.shape
+    x0, y0, x1, y1 = roi if roi is not None else (0, 0, w, h)
+    margin = 16
+    x0, y0, x1, y1 = max(0, x0 - margin), max(0, y0 - margin), min(w, x1 + margin), min(h, y1 + margin)
+    to_u8 = lambda a: (np.clip(a[y0:y1, x0:x1], 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)  # noqa: E731
+    tvl1 = cv2.optflow.DualTVL1OpticalFlow_create()
+    tvl1.setUseInitialFlow(True)
+    refined = tvl1.calc(to_u8(prev), to_u8(nxt), np.ascontiguousarray(flow[y0:y1, x0:x1]))
+    flow = flow.copy()
+    flow[y0:y1, x0:x1] = refined
+    return flow, cov
 
 
 def _fmt_option(v) -> str:
@@ -52,6 +78,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quality", default="accurate", help="a solver.pipeline.QUALITY_PRESETS name")
     ap.add_argument("--sparsity", type=float, default=None,
                     help="feed-forward sparsity prior z (EstimatorOptions.sparsity; 0 = off)")
+    ap.add_argument("--noise", type=float, default=2.0, help="camera noise σ in grey levels")
+    ap.add_argument("--no-codec", action="store_true", help="skip the mp4v encode/decode round trip")
+    ap.add_argument("--reference-flow", action="store_true",
+                    help="also analyse each perturbed clip with Dual TV-L1 refining the tracker's flow")
     args = ap.parse_args(argv)
     from solver.pipeline import quality_preset
     quality, preset = quality_preset(args.quality)
@@ -72,14 +102,19 @@ def main(argv=None) -> int:
     gpl = place_face(gm, ASTRONAUT_LANDMARKS, ASTRONAUT_SIZE)
     print(f"models ready in {time.perf_counter() - t0:.1f} s (generator: {len(gm.vertices)} vertices)")
     rows = []
+    reference_rows = []
+    reference_seconds = 0.0
     worst = None
     for case in cases:
         i = CASES.index(case)            # the case's own seed: a --cases subset repeats the full table's clips
         for kind in ("perturbed", "same model"):
             gen = (gm, gpl, gph) if kind == "perturbed" else (model, placement, physics)
             t1 = time.perf_counter()
-            clip = make_clip(case, ref, *gen, FPS, frames=args.frames, seed=10 + i)
+            clip = make_clip(case, ref, *gen, FPS, frames=args.frames, seed=10 + i, noise=args.noise,
+                             codec=not args.no_codec)
+            t_analyse = time.perf_counter()
             tr, out = analyse(clip, model, physics, placement, FPS, estimator=est_opts, **preset)
+            t_analyse = time.perf_counter() - t_analyse
             s = scores(clip, out, tr)
             dt = time.perf_counter() - t1
             ok_lm = s["lm_rms"] <= s["lm_goal"]
@@ -93,6 +128,17 @@ def main(argv=None) -> int:
             print(f"{case:12s} {kind:10s} lm {s['lm_rms']:.2f}/{s['lm_goal']:.2f}  v {s['v_rms']:.2f}/{s['v_goal']:.2f}"
                   f"  pose {s['pose_t']:.2f}px {s['pose_r']:.2f}° {s['pose_s']:.2f}%  r {_fmt_groups(s['r'])}"
                   f"  leak {_fmt_groups(s['leak'])}  L/R {s['lr_ratio']:.2f}  failed {s['frames_failed']}  ({dt:.0f} s)")
+            if kind == "perturbed" and args.reference_flow:
+                t2 = time.perf_counter()
+                tr_ref, out_ref = analyse(clip, model, physics, placement, FPS, estimator=est_opts,
+                                          flow_function=reference_flow, **preset)
+                ms_ref = 1000 * (time.perf_counter() - t2) / len(clip.frames)
+                s_ref = scores(clip, out_ref, tr_ref)
+                s_ref.update(case=case, ms_ref=ms_ref, ms_ours=1000 * t_analyse / len(clip.frames))
+                reference_rows.append((s, s_ref))
+                reference_seconds += time.perf_counter() - t2
+                print(f"{case:12s} TV-L1      lm {s_ref['lm_rms']:.2f}  v {s_ref['v_rms']:.2f}  "
+                      f"leak {_fmt_groups(s_ref['leak'])}  ({time.perf_counter() - t2:.0f} s)")
             if kind == "perturbed":
                 score = s["lm_rms"] / s["lm_goal"]
                 if worst is None or score > worst[0]:
@@ -108,7 +154,8 @@ def main(argv=None) -> int:
         f"linear muscles' insertions moved by up to {args.insertion_shift:.0%} of their length, skin moduli and "
         f"per-region thickness changed by up to ±{args.stiffness:.0%}, full dynamic response "
         "(`physics.simulate`), dense Clough–Tocher warp with `cv2.remap`, head motion (≤ 3 px, ≤ 4°, ±4%), "
-        "noise σ = 2, mp4v encode/decode.  *same model* = the analysing face generated the clip.  "
+        f"noise σ = {args.noise:g}, " + ("no codec" if args.no_codec else "mp4v encode/decode") + ".  "
+        "*same model* = the analysing face generated the clip.  "
         f"Analysis preset `{quality}` ({', '.join(f'{k}={_fmt_option(v)}' for k, v in preset.items())}"
         + ("" if not est_opts.sparsity_groups else
            f", parts of one muscle share {est_opts.sparsity_group_share:g} of their sparsity prior: "
@@ -150,12 +197,46 @@ def main(argv=None) -> int:
               + " (perturbed); "
               + ", ".join(f"{s['case']} {s['v_low_info_share']:.2f}" for s in rows if s["kind"] != "perturbed")
               + " (same model)."]
-    lines += ["", f"Total time {time.perf_counter() - t0:.0f} s."]
+    lines += ["", f"Total time {time.perf_counter() - t0 - reference_seconds:.0f} s"
+              + (f" (and {reference_seconds:.0f} s for `--reference-flow`)." if reference_rows else ".")]
     md = "\n".join(lines)
     print(md)
+    suffix = "" if quality == "accurate" else f"_{quality}"
+    if args.noise != 2.0 or args.no_codec:        # not the issue's camera: not the tables of record
+        args.no_write = True
     if not args.no_write:
-        write_section("roundtrip" if quality == "accurate" else f"roundtrip_{quality}", md)
+        write_section("roundtrip" + suffix, md)
+    if reference_rows:
+        md_ref = _reference_table(reference_rows, quality)
+        print(md_ref)
+        if not args.no_write:
+            write_section("roundtrip_reference_flow" + suffix, md_ref)
     return 0
+
+
+def _reference_table(pairs, quality) -> str:
+    """Ours against the TV-L1-refined flow on the perturbed clips (``--reference-flow``)."""
+    y = lambda b: "✓" if b else "✗"  # noqa: E731
+    lines = [
+        f"### Is the flow the limit?  Perturbed clips with the flow refined by Dual TV-L1 (`{quality}`)",
+        "",
+        "`benchmarks/bench_roundtrip.py --reference-flow`: the same clips and estimator, each flow call "
+        "followed by OpenCV's Dual TV-L1 started from our flow in the face box (our covariance kept; "
+        "`reference_flow`).  Cells: ours → TV-L1; ✓/✗ for the TV-L1 row against the same goals.",
+        "",
+        "| case | landmarks px (goal) | vertices px (goal) | measured vertices px | inactive peak / top (max) | "
+        "ms/frame |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s, r in pairs:
+        leak = lambda d: max(d.values(), default=0.0)  # noqa: E731
+        lines.append(
+            f"| {s['case']} | {s['lm_rms']:.2f} → {r['lm_rms']:.2f} ({r['lm_goal']:.2f}) {y(r['lm_rms'] <= r['lm_goal'])} | "
+            f"{s['v_rms']:.2f} → {r['v_rms']:.2f} ({r['v_goal']:.2f}) {y(r['v_rms'] <= r['v_goal'])} | "
+            f"{s['v_measured_rms']:.2f} → {r['v_measured_rms']:.2f} | "
+            f"{leak(s['leak']):.2f} → {leak(r['leak']):.2f} {y(leak(r['leak']) <= 0.15)} | "
+            f"{r['ms_ours']:.0f} → {r['ms_ref']:.0f} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -733,9 +733,11 @@ class FaceTracker:
     holds; after ``lost_after`` such frames the face is searched for by normalised correlation with
     the placement-frame patch (no flow is computed until it is found).
     ``step(gray, flow, cov)`` with a given prev→current flow integrates frame to frame instead.
+    ``flow_function`` replaces :func:`solver.flow.estimate_flow` (same signature and returns), for
+    diagnostics such as ``benchmarks/bench_roundtrip.py --reference-flow``.
     """
 
-    def __init__(self, model, physics, placement, first_frame_gray, fps, **options):
+    def __init__(self, model, physics, placement, first_frame_gray, fps, *, flow_function=None, **options):
         from .mapping import build_mapping
         from .pose import Pose
         opts = TrackerOptions()
@@ -790,7 +792,7 @@ class FaceTracker:
         self.canvas_box = m.padded_box(0.35)
         self.meas_map = m.subsampled(max(1, int(opts.sample_step)), origin=self.canvas_box[:2])
         self._canvas_setup()
-        self._flow = _flow_function()
+        self._flow = flow_function or _flow_function()
         self.reset()
 
     # -- state ------------------------------------------------------------------------------------

@@ -391,7 +391,8 @@ def make_clip(case: str, ref: np.ndarray, gen_model, gen_placement, gen_physics,
 # ------------------------------------------------------------------------------------------------
 # Analysis and scores
 # ------------------------------------------------------------------------------------------------
-def analyse(clip: Clip, model, physics, placement, fps: float, *, max_face_px=None, **tracker_options):
+def analyse(clip: Clip, model, physics, placement, fps: float, *, max_face_px=None, flow_function=None,
+            **tracker_options):
     """Run :class:`~solver.estimation.FaceTracker` over a clip; returns per-frame arrays.
 
     ``max_face_px`` analyses at :class:`~solver.estimation.WorkingScale` as the pipeline does; the
@@ -399,7 +400,8 @@ def analyse(clip: Clip, model, physics, placement, fps: float, *, max_face_px=No
     """
     from .estimation import FaceTracker, WorkingScale
     ws = WorkingScale(placement, max_face_px)
-    tr = FaceTracker(model, physics, ws.placement, ws.frame(clip.frames[0]), fps, **tracker_options)
+    tr = FaceTracker(model, physics, ws.placement, ws.frame(clip.frames[0]), fps,
+                     flow_function=flow_function, **tracker_options)
     res = [ws.result(tr.neutral_result())]
     qs = [np.zeros(tr.rm.k)]
     # The flow's own vertex measurement (last pass, placement px of the clip): what the estimate

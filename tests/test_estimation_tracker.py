@@ -217,6 +217,26 @@ def test_given_frame_to_frame_flow_is_integrated(scene):
         tr.step(ref, still[:, :-1], cov)
 
 
+def test_a_given_flow_function_replaces_the_probabilistic_flow(scene):
+    """``flow_function`` (the diagnostics' hook, e.g. a reference flow) is what the tracker measures with."""
+    model, physics, placement, ref = scene
+    boxes = []
+
+    def uniform_shift(prev, nxt, levels, *, roi=None, **options):
+        boxes.append(roi)
+        h, w = prev.shape
+        flow = np.zeros((h, w, 2), np.float32)
+        flow[..., 0] = 2.0
+        return flow, np.tile(np.float32([0.02, 0.0, 0.02]), (h, w, 1))
+
+    tr = FaceTracker(model, physics, placement, ref, 30.0, flow_function=uniform_shift)
+    r = tr.step(ref)        # the frame has not moved, but the given flow says it moved 2 px right
+    assert boxes and all(b is not None for b in boxes)
+    # Each pass measures the residual from its own synthesis, so every call adds its 2 px.
+    assert r.success and abs(r.pose[0] - 2.0 * len(boxes)) < 0.1 and abs(r.pose[1]) < 0.1
+    assert np.abs(r.actuations).max() < 0.05
+
+
 def test_coarse_warp_grid_synthesises_the_same_frame(scene):
     model, physics, placement, ref = scene
     fine = FaceTracker(model, physics, placement, ref, 30.0, warp_step=1)
