@@ -470,6 +470,10 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
                            np.asarray(model.lower_lip_seam)]).astype(np.int64)
     seen[edge] = False
     v_err = float(np.sqrt(((est_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
+    # The same vertices from the Kalman estimate itself (Ψ q̂), as for the landmarks above.
+    n_v = m.n_vertices
+    modal_v = np.stack([(tracker.Phi_xy @ out["q"][i]).reshape(n_v, 2) @ tracker.L.T for i in range(T)])
+    v_modal = float(np.sqrt(((modal_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
     v_motion = float(np.sqrt((truth_v[:, seen] ** 2).sum(-1).mean()))
     # What limits v_err: (1) the measurement itself — the flow's last-pass vertex motion, mapped
     # by 𝓜, at the same vertices; (2) the span — the best per-frame least-squares fit of the 36
@@ -535,7 +539,7 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     g_apex = np.abs(gt[apex]).max()
     fit_leak = float(max([abs(g_fit[g]) for g in range(G.shape[0]) if not active[g]] or [0.0]) / max(g_apex, 1e-9))
     res = dict(lm_rms=lm_rms, lm_modal_rms=lm_modal_rms, lm_motion_rms=lm_motion_rms, fit_leak=fit_leak,
-               v_rms=v_err, v_motion_rms=v_motion, v_measured_rms=v_meas, v_span_rms=v_span,
+               v_rms=v_err, v_modal_rms=v_modal, v_motion_rms=v_motion, v_measured_rms=v_meas, v_span_rms=v_span,
                v_span_bounded_rms=v_span_bounded, v_low_info_share=v_low_info_share,
                pose_t=pose_t, pose_r=pose_r, pose_s=pose_s, r=r, leak=leak,
                frames_failed=int((~out["success"]).sum()), clipped=int(tracker.clipped_count))
