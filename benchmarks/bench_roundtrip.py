@@ -8,7 +8,7 @@ with the same head motion, camera noise (σ = 2) and mp4v round trip.
         [--sparsity Z]   (the feed-forward's sparsity prior z, 0 = off; default: EstimatorOptions')
         [--noise SIGMA] [--no-codec]   (the camera: grey-level noise, mp4v round trip; printed only)
         [--reference-flow]   (also each perturbed clip with the tracker's flow refined by OpenCV's
-                              Dual TV-L1: is our flow what limits the goals?  About 50x slower)
+                              Dual TV-L1: is our flow what limits the goals?  35-55x slower)
 """
 from __future__ import annotations
 
@@ -35,8 +35,8 @@ FPS = 30.0
 def reference_flow(prev, nxt, levels, *, roi=None, **options):
     """:func:`solver.flow.estimate_flow`, then OpenCV's Dual TV-L1 from it in the box (a diagnostic).
 
-    TV-L1 is the most accurate flow of ``flowbench``'s face sets (EPE 0.06 px against our 0.09) at
-    ~150x the cost.  It has no covariance, so ours is kept: this asks what a better flow *value*
+    TV-L1 is the most accurate flow of ``flowbench``'s face sets (face_small EPE 0.064 px against our
+    0.093) at ~160x the flow's time (35-55x the tracker's time per frame).  It has no covariance, so ours is kept: this asks what a better flow *value*
     gives the same estimator, not how a second method weighs its own errors.
     """
     import cv2
@@ -169,10 +169,10 @@ def main(argv=None) -> int:
         "smile: `_r` peak ≤ 15% of `_l`.",
         "",
         "Extra columns: *Ψq̂ lm*, *Ψq̂ v* = landmark and vertex RMS of the Kalman estimate itself (modal "
-        "basis) instead of the shape keys `U a`; *exact-fit leak* = the largest inactive group of the best bounded fit of the 36 "
-        "shape keys to the true apex motion (no flow, no noise) — the identifiability limit of the muscle set; "
-        "what limits *vertices*: *measured* = the flow's own last-pass vertex motion (mapped by 𝓜) at the same "
-        "vertices; *span floor* = the best per-frame fit of the 36 shape keys to the true motion, with any "
+        "basis) instead of the shape keys `U a`; *exact-fit leak* = the largest inactive group of the best "
+        "bounded fit of the 36 shape keys to the true apex motion (no flow, no noise) — the identifiability "
+        "limit of the muscle set; what limits *vertices*: *measured* = the flow's own last-pass vertex motion "
+        "(mapped by 𝓜) at the same vertices; *span floor* = the best per-frame fit of the 36 shape keys to the true motion, with any "
         "actuations / with actuations in the feed-forward's bounds [0, 1.5] (no estimate `U a` can do better).",
         "",
         "| case | clip by | landmarks px (goal) | Ψq̂ lm | vertices px (goal) | Ψq̂ v | measured / span floor "
@@ -203,7 +203,8 @@ def main(argv=None) -> int:
     md = "\n".join(lines)
     print(md)
     suffix = "" if quality == "accurate" else f"_{quality}"
-    if args.noise != 2.0 or args.no_codec:        # not the issue's camera: not the tables of record
+    if (args.noise != 2.0 or args.no_codec) and not args.no_write:
+        print("(not written to BENCHMARKS.md: --noise / --no-codec is not the issue's camera)")
         args.no_write = True
     if not args.no_write:
         write_section("roundtrip" + suffix, md)
