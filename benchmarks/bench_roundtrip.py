@@ -172,8 +172,9 @@ def main(argv=None) -> int:
         "basis) instead of the shape keys `U a`; *exact-fit leak* = the largest inactive group of the best "
         "bounded fit of the 36 shape keys to the true apex motion (no flow, no noise) — the identifiability "
         "limit of the muscle set; what limits *vertices*: *measured* = the flow's own last-pass vertex motion "
-        "(mapped by 𝓜) at the same vertices; *span floor* = the best per-frame fit of the 36 shape keys to the true motion, with any "
-        "actuations / with actuations in the feed-forward's bounds [0, 1.5] (no estimate `U a` can do better).",
+        "(mapped by 𝓜) at the same vertices; *span floor* = the best per-frame fit of the 36 shape keys to "
+        "the true motion, with any actuations / with actuations in the feed-forward's bounds [0, 1.5] (no "
+        "estimate `U a` can do better).",
         "",
         "| case | clip by | landmarks px (goal) | Ψq̂ lm | vertices px (goal) | Ψq̂ v | measured / span floor "
         "(any a / bounded a) | pose px / ° / % | r active groups | inactive peak / top | exact-fit leak | R/L | "
