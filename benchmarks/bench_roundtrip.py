@@ -35,9 +35,10 @@ FPS = 30.0
 def reference_flow(prev, nxt, levels, *, roi=None, **options):
     """:func:`solver.flow.estimate_flow`, then OpenCV's Dual TV-L1 from it in the box (a diagnostic).
 
-    TV-L1 is the most accurate flow of ``flowbench``'s face sets (face_small EPE 0.064 px against our
-    0.093) at ~160x the flow's time (35-55x the tracker's time per frame).  It has no covariance, so ours is kept: this asks what a better flow *value*
-    gives the same estimator, not how a second method weighs its own errors.
+    TV-L1 is the most accurate flow of ``flowbench``'s face sets (face_small EPE 0.064 px against
+    our 0.093) at ~160x the flow's time (35-55x the tracker's time per frame).  It has no
+    covariance, so ours is kept: this asks what a better flow *value* gives the same estimator,
+    not how a second method weighs its own errors.
     """
     import cv2
     from solver.flow import estimate_flow
@@ -234,7 +235,8 @@ def _reference_table(pairs, quality) -> str:
     for s, r in pairs:
         leak = lambda d: max(d.values(), default=0.0)  # noqa: E731
         lines.append(
-            f"| {s['case']} | {s['lm_rms']:.2f} → {r['lm_rms']:.2f} ({r['lm_goal']:.2f}) {y(r['lm_rms'] <= r['lm_goal'])} | "
+            f"| {s['case']} | {s['lm_rms']:.2f} → {r['lm_rms']:.2f} ({r['lm_goal']:.2f}) "
+            f"{y(r['lm_rms'] <= r['lm_goal'])} | "
             f"{s['v_rms']:.2f} → {r['v_rms']:.2f} ({r['v_goal']:.2f}) {y(r['v_rms'] <= r['v_goal'])} | "
             f"{s['v_measured_rms']:.2f} → {r['v_measured_rms']:.2f} | "
             f"{leak(s['leak']):.2f} → {leak(r['leak']):.2f} {y(leak(r['leak']) <= 0.15)} | "
