@@ -6,9 +6,12 @@ with the same head motion, camera noise (σ = 2) and mp4v round trip.
 
     .venv/bin/python benchmarks/bench_roundtrip.py [--cases smile,anger] [--frames 40] [--no-write]
         [--sparsity Z]   (the feed-forward's sparsity prior z, 0 = off; default: EstimatorOptions')
-        [--noise SIGMA] [--no-codec]   (the camera: grey-level noise, mp4v round trip; printed only)
+        [--noise SIGMA] [--no-codec]   (the camera: grey-level noise, mp4v round trip)
         [--reference-flow]   (also each perturbed clip with the tracker's flow refined by OpenCV's
                               Dual TV-L1: is our flow what limits the goals?  35-55x slower)
+
+Only the full default set-up (any ``--quality``) writes its tables to BENCHMARKS.md; any other
+set-up is printed only.
 """
 from __future__ import annotations
 
@@ -205,8 +208,15 @@ def main(argv=None) -> int:
     md = "\n".join(lines)
     print(md)
     suffix = "" if quality == "accurate" else f"_{quality}"
-    if (args.noise != 2.0 or args.no_codec) and not args.no_write:
-        print("(not written to BENCHMARKS.md: --noise / --no-codec is not the issue's camera)")
+    # Only the full table of the issue's set-up is the table of record.
+    partial = [name for name, off in (("--cases", cases != list(CASES)), ("--frames", args.frames != 40),
+                                      ("--sparsity", args.sparsity is not None),
+                                      ("--noise", args.noise != 2.0), ("--no-codec", args.no_codec),
+                                      ("--density", args.density != 1.4),
+                                      ("--insertion-shift", args.insertion_shift != 0.1),
+                                      ("--stiffness", args.stiffness != 0.2)) if off]
+    if partial and not args.no_write:
+        print(f"(not written to BENCHMARKS.md: {', '.join(partial)} differ from the issue's set-up)")
         args.no_write = True
     if not args.no_write:
         write_section("roundtrip" + suffix, md)
