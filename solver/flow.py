@@ -86,6 +86,17 @@ speed by ``benchmarks/bench_flow.py`` on the flowbench sets):
   classical constant-flow window, smooth but biased where the flow varies; 0: each about its own
   estimate, unbiased but noisy).  0.2 cut the face-set EPE by a third against 1.
 
+* ``refine`` α – an optional variational refinement of the final full-resolution flow (not in
+  the thesis): OpenCV's ``VariationalRefinement`` (brightness and gradient constancy with a
+  smoothness term of weight α, the refinement step of DIS flow; Brox et al. 2004), started from
+  the estimate, on the (photometrically normalised) frames.  A window of σ px averages a motion
+  that is local on that scale; the variational step's per-pixel data term with weak smoothness
+  recovers it where the image has texture.  The covariance stays the windowed posterior's (the
+  refinement has none of its own).  Off by default; the ``accurate`` tracker preset uses α = 10.  Round trip (``accurate``, anger's inner
+  brows, three noise/head-motion seeds): landmark RMS 0.35 / 0.34 / 0.35 → 0.30 / 0.29 / 0.30 px;
+  α = 5: 0.28 px but the real clip's laugh read as 32 % less zygomatic with twice the clipped
+  actuations; α = 20 (OpenCV's default): 0.34 px.
+
 Speed: everything is vectorised float32 OpenCV/numpy — separable filters, box sums, closed-form 2×2
 solves, ``cv2.remap``.  The ``strided`` finest levels (by default the three finest) keep all
 their constraints (warp, derivatives and products at the level's resolution) but sum windows and
@@ -155,6 +166,7 @@ DEFAULTS = dict(
     normalize=True,         # robust global gain/offset of next vs prev (intensity quantiles)
     edge=(0.5, 0.5, 1.0),   # edge-aware window: intensity scale σr per level, finest first (None = plain window)
     drop_outside=True,      # constraints whose warped position leaves the next frame are dropped (Eq. 3.9)
+    refine=None,            # smoothness α of a variational refinement of the final flow (None = off)
 )
 #: Iterations (horizontal + vertical passes) of the edge-aware window's recursive domain transform.
 _EDGE_ITERS = 2
@@ -304,6 +316,11 @@ def _options(options):
     o["edge"] = tuple(None if e is None else float(e) for e in edge)
     if o["lambda_ft"] is not None and not (np.isfinite(o["lambda_ft"]) and o["lambda_ft"] > 0):
         raise ValueError(f"lambda_ft must be None or a positive number, got {o['lambda_ft']!r}")
+    refine = o["refine"]
+    if refine is not None and not (isinstance(refine, number) and not isinstance(refine, bool)
+                                   and np.isfinite(refine) and refine > 0):
+        raise ValueError(f"refine must be None or a positive smoothness weight, got {refine!r}")
+    o["refine"] = None if refine is None else float(refine)
     return o
 
 
@@ -606,15 +623,29 @@ def _flow_full(a, b, levels, o, stats=None):
                                        stride=1 << (g - l), calibrate=l < o["calibrated"],
                                        guide=None if sr is None else gauss[g], edge=sr, photo=photo)
         sgrid = g
-    if sgrid != 0:      # E to full resolution, both fields in one call per grid
-        flow, cov = cv2.merge([vx, vy]), cv2.merge([c11, c12, c22])
-        for q in range(sgrid - 1, -1, -1):
-            size = (pa[q].shape[1], pa[q].shape[0])
-            flow, cov = cv2.pyrUp(flow, dstsize=size), cv2.pyrUp(cov, dstsize=size)
-        return flow, cov
-    flow = cv2.merge([vx, vy])
-    cov = cv2.merge([c11, c12, c22])
+    flow, cov = cv2.merge([vx, vy]), cv2.merge([c11, c12, c22])
+    for q in range(sgrid - 1, -1, -1):      # E to full resolution, both fields in one call per grid
+        size = (pa[q].shape[1], pa[q].shape[0])
+        flow, cov = cv2.pyrUp(flow, dstsize=size), cv2.pyrUp(cov, dstsize=size)
+    if o["refine"] is not None:
+        b_n = b if not o["normalize"] or (gain == 1.0 and offset == 0.0) else (b - offset) / gain
+        flow = variational_refinement(a, b_n, flow, o["refine"])
     return flow, cov
+
+
+def variational_refinement(a, b, flow, alpha):
+    """``flow`` (a → b) refined by OpenCV's ``VariationalRefinement`` with smoothness weight ``alpha``.
+
+    The ``refine`` option of :func:`estimate_flow` (see the module docstring); ``a``, ``b`` float32
+    in [0, 1] (8-bit inside OpenCV's refinement), ``flow`` (H, W, 2) float32 px.  Returns a new array.
+    """
+    def to_u8(img):      # rounded and saturated
+        return img if img.dtype == np.uint8 else cv2.convertScaleAbs(img, alpha=255.0)
+    refined = np.ascontiguousarray(flow, dtype=np.float32).copy()
+    vr = cv2.VariationalRefinement_create()
+    vr.setAlpha(float(alpha))
+    vr.calc(to_u8(a), to_u8(b), refined)
+    return refined
 
 
 #: Photometric changes smaller than this (|gain - 1|, |offset|) are left alone: they are within the

@@ -38,6 +38,9 @@ def _render(px, py, gain=1.0, src="full"):
 def _field(X, Y, kind):
     if kind == "translation":
         return np.full_like(X, 1.37), np.full_like(X, -0.81)
+    if kind == "bump":        # a motion local on the scale of a flow window (a brow's inner end)
+        g = np.exp(-((X - 160) ** 2 + (Y - 150) ** 2) / (2 * 6.0 ** 2))
+        return 2.0 * g, -1.0 * g
     # smooth non-rigid warp: translation + two broad bumps + a slow swirl (|flow| <= ~3.5 px)
     u = 0.9 + 1.6 * np.exp(-(((X - 120) / 40) ** 2 + ((Y - 140) / 50) ** 2)) \
         + 0.6 * np.sin(2 * np.pi * Y / SIZE)
@@ -421,6 +424,38 @@ def test_edge_option_validated():
         with pytest.raises(ValueError):
             estimate_flow(a, a, edge=bad)
     flow, cov = estimate_flow(a, a, edge=(0.5, None))     # plain window on the coarser levels
+    _assert_valid(flow, cov, a.shape)
+
+
+def test_variational_refinement_recovers_a_local_motion():
+    """``refine``: the windowed estimate averages a motion local on the window's scale; the
+    variational refinement recovers it (full frame and roi) and leaves the covariance alone."""
+    a, b, gt = make_pair("bump", noise=1.0, src="face")       # on her face's skin
+    bump = (slice(144, 157), slice(154, 167))
+    opts = {"edge": None, "sigma": (5.0, 7.0)}
+    plain, cov = estimate_flow(a, b, 4, **opts)
+    refined, cov_r = estimate_flow(a, b, 4, refine=10.0, **opts)
+    _assert_valid(refined, cov_r, a.shape)
+    assert np.array_equal(cov, cov_r)
+    def bump_epe(flow):
+        return np.sqrt(((flow[bump].astype(np.float64) - gt[bump]) ** 2).sum(-1)).mean()
+
+    e_plain, e_ref = bump_epe(plain), bump_epe(refined)
+    assert e_ref <= 0.8 * e_plain, (e_plain, e_ref)
+    assert _epe(refined, gt).mean() <= _epe(plain, gt).mean()        # no worse elsewhere
+    roi = (110, 100, 210, 200)
+    plain_roi, _ = estimate_flow(a, b, 4, roi=roi, **opts)
+    refined_roi, _ = estimate_flow(a, b, 4, roi=roi, refine=10.0, **opts)
+    assert bump_epe(refined_roi) <= 0.8 * bump_epe(plain_roi), (bump_epe(plain_roi), bump_epe(refined_roi))
+    assert (refined_roi[:roi[1]] == 0).all()                          # still nothing outside the box
+
+
+def test_refine_option_validated():
+    a = np.zeros((40, 50), np.uint8)
+    for bad in (0.0, -1.0, float("nan"), "x", True):
+        with pytest.raises(ValueError):
+            estimate_flow(a, a, refine=bad)
+    flow, cov = estimate_flow(a, a, refine=5)
     _assert_valid(flow, cov, a.shape)
 
 
