@@ -8,7 +8,7 @@ with the same head motion, camera noise (σ = 2) and mp4v round trip.
         [--sparsity Z]   (the feed-forward's sparsity prior z, 0 = off; default: EstimatorOptions')
         [--noise SIGMA] [--no-codec]   (the camera: grey-level noise, mp4v round trip)
         [--reference-flow]   (also each perturbed clip with the tracker's flow refined by OpenCV's
-                              Dual TV-L1: is our flow what limits the goals?  35-55x slower)
+                              Dual TV-L1: is our flow what limits the goals?  About 25x slower)
 
 Only the full default set-up (any ``--quality``) writes its tables to BENCHMARKS.md; any other
 set-up is printed only.
@@ -39,9 +39,9 @@ def reference_flow(prev, nxt, levels, *, roi=None, **options):
     """:func:`solver.flow.estimate_flow`, then OpenCV's Dual TV-L1 from it in the box (a diagnostic).
 
     TV-L1 is the most accurate flow of ``flowbench``'s face sets (face_small EPE 0.064 px against
-    our 0.093) at ~160x the flow's time (35-55x the tracker's time per frame).  It has no
-    covariance, so ours is kept: this asks what a better flow *value* gives the same estimator,
-    not how a second method weighs its own errors.
+    our 0.093) at ~160x the flow's time (about 25x the tracker's time per frame with ``accurate``'s
+    refinement).  It has no covariance, so ours is kept: this asks what a better flow *value*
+    gives the same estimator, not how a second method weighs its own errors.
     """
     import cv2
     from solver.flow import estimate_flow

@@ -87,7 +87,7 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
         items=[("fast", "Fast", "One analysis-by-synthesis pass a frame; faces analysed at up to "
                 "200 px (over 60 frames/s on two cores)"),
                ("accurate", "Accurate", "Two passes a frame; faces analysed at up to 320 px "
-                "(about 2.6 times slower, more precise on small or fast local motions)")],
+                "(about 4.5 times slower, more precise on small or fast local motions)")],
         description="Speed against precision of Analyze ($FACSPLUS_QUALITY overrides it)")
 
     def draw(self, context):

@@ -30,7 +30,7 @@ class QualityError(ValueError):
 #: face's larger side, px; larger faces are analysed on downscaled frames, see
 #: ``estimation.WorkingScale``).  ``fast`` (the default of ``convert`` and Analyze) runs one pass on
 #: faces of up to 200 px: the whole ``convert`` runs at over 60 frames/s on a 2-core machine.
-#: ``accurate`` adds a second pass at up to 320 px, about 2.6 times slower, for small or fast local
+#: ``accurate`` adds a second pass at up to 320 px, about 4.5 times slower, for small or fast local
 #: motions (figures in BENCHMARKS.md, "End to end" and "Round trip").  Below ~170 px a raised brow
 #: is lost in one pass (round trip raise_brow 0.44 px at 175 px, 0.77 px at 165 px, 0.39 px at
 #: 200 px, measured with the σ 7 window), hence 200.
@@ -56,9 +56,17 @@ class QualityError(ValueError):
 #: 6.94 → 6.97.  The flow's edge-aware windows (``flow.DEFAULTS["edge"]``) took
 #: the round trip's anger further (0.54 px) but the real clip's corners the other way (95th
 #: percentile 9.60 px, max 11.03; 78 clipped actuations against 23), so neither preset uses them.
+#: ``accurate`` refines each flow variationally (``flow_options["refine"]``, smoothness α = 10;
+#: ``solver.flow`` docstring): anger's landmarks 0.35 → 0.30 px (three seeds: 0.342 → 0.290,
+#: 0.351 → 0.296 px), every other perturbed row within 0.01 px or better, the same-model rows
+#: unchanged or better; the real clip's laugh reads the same (zygomatic ratio 56×, clipped
+#: actuations 26 → 28; mouth corners mean 3.69 → 3.64 px, 95th percentile 5.87 → 6.07).
+#: α = 5 went further on anger (0.28 px) but read the laugh with a third less zygomatic and twice
+#: the clipped actuations.  Not in ``fast``: one refinement per pass costs about as much as a
+#: third of the pass, which the 60 frames/s goal has no room for.
 QUALITY_PRESETS = {
     "accurate": {"iterations": 2, "max_face_px": 320.0, "warp_iterations": 6,
-                 "flow_options": {"edge": None, "sigma": (5.0, 7.0)},
+                 "flow_options": {"edge": None, "sigma": (5.0, 7.0), "refine": 10.0},
                  "estimator": {"sparsity_groups": MUSCLE_PARTS, "sparsity_group_share": 0.5}},
     "fast": {"iterations": 1, "max_face_px": 200.0,
              "flow_options": {"edge": None, "sigma": (5.0, 7.0)},
