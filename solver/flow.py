@@ -92,10 +92,10 @@ speed by ``benchmarks/bench_flow.py`` on the flowbench sets):
   the estimate, on the (photometrically normalised) frames.  A window of σ px averages a motion
   that is local on that scale; the variational step's per-pixel data term with weak smoothness
   recovers it where the image has texture.  The covariance stays the windowed posterior's (the
-  refinement has none of its own).  Off by default; the ``accurate`` tracker preset uses α = 10.  Round trip (``accurate``, anger's inner
-  brows, three noise/head-motion seeds): landmark RMS 0.35 / 0.34 / 0.35 → 0.30 / 0.29 / 0.30 px;
-  α = 5: 0.28 px but the real clip's laugh read as 32 % less zygomatic with twice the clipped
-  actuations; α = 20 (OpenCV's default): 0.34 px.
+  refinement has none of its own).  Off by default; the ``accurate`` tracker preset uses α = 10.
+  Round trip (``accurate``, anger's inner brows, three noise/head-motion seeds): landmark RMS
+  0.35 / 0.34 / 0.35 → 0.30 / 0.29 / 0.30 px; α = 5: 0.28 px but the real clip's laugh read as
+  32 % less zygomatic with twice the clipped actuations; α = 20 (OpenCV's default): 0.34 px.
 
 Speed: everything is vectorised float32 OpenCV/numpy — separable filters, box sums, closed-form 2×2
 solves, ``cv2.remap``.  The ``strided`` finest levels (by default the three finest) keep all

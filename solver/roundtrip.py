@@ -445,12 +445,9 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     # separates what the 36 static responses cannot represent from what was not measured.
     from .pose import Pose
     lm_idx = tracker.lm_idx
-    rows = np.concatenate([[3 * i, 3 * i + 1] for i in lm_idx])
-    lm_q = []
-    for i in range(T):
-        d = (tracker.rm.Phi[rows] @ out["q"][i]).reshape(-1, 2) @ tracker.L.T
-        pose = Pose(*out["pose"][i], center=tracker.pose0.center)
-        lm_q.append(pose.apply(tracker.mapping.vertex_px[lm_idx] + d))
+    modal_v = np.stack([tracker._disp_px(q) for q in out["q"]])      # Ψ q̂, (T, n, 2) placement px
+    lm_q = [Pose(*out["pose"][i], center=tracker.pose0.center).apply(
+        tracker.mapping.vertex_px[lm_idx] + modal_v[i, lm_idx]) for i in range(T)]
     lm_modal_rms = float(np.sqrt(((np.array(lm_q) - clip.landmarks_px) ** 2).sum(-1).mean()))
     lm_motion = clip.landmarks_px - clip.landmarks_px[0]
     lm_motion_rms = float(np.sqrt((lm_motion ** 2).sum(-1).mean()))
@@ -471,8 +468,6 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     seen[edge] = False
     v_err = float(np.sqrt(((est_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
     # The same vertices from the Kalman estimate itself (Ψ q̂), as for the landmarks above.
-    n_v = m.n_vertices
-    modal_v = np.stack([(tracker.Phi_xy @ out["q"][i]).reshape(n_v, 2) @ tracker.L.T for i in range(T)])
     v_modal = float(np.sqrt(((modal_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
     v_motion = float(np.sqrt((truth_v[:, seen] ** 2).sum(-1).mean()))
     # What limits v_err: (1) the measurement itself — the flow's last-pass vertex motion, mapped
