@@ -46,7 +46,10 @@ ROI_BOX = (210, 10, 430, 350)
 def _roi_variants():
     from solver.estimation import TrackerOptions
     t = TrackerOptions()
-    return t.flow_levels, [("tracker", dict(t.flow_options)), ("plain", dict(edge=None)), ("defaults", {})]
+    from solver.pipeline import QUALITY_PRESETS
+    presets = [(f"preset {name}", dict(p["flow_options"])) for name, p in QUALITY_PRESETS.items()]
+    return t.flow_levels, [("tracker", dict(t.flow_options))] + presets + [("plain", dict(edge=None)),
+                                                                          ("defaults", {})]
 
 
 def _roi_frame(x):
@@ -78,6 +81,7 @@ CURVE = [
     ("L5_w112_edge1", 5, dict(warps=(1, 1, 2), edge=1.0)),
     ("L5_w112_nodrop", 5, dict(warps=(1, 1, 2), drop_outside=False)),
     ("L5_w122", 5, dict(warps=(1, 2, 2))),
+    ("L5_w112_refine10", 5, dict(warps=(1, 1, 2), refine=10.0)),
 ]
 
 
@@ -364,7 +368,8 @@ def main(argv=None):
           "tent window on every level and out-of-frame constraints kept (the defaults before the edge-aware "
           "window); `plain_drop`: tent windows, out-of-frame constraints dropped; `edgefine`: edge-aware "
           "(σr = 0.5) on the two finest levels only; `edge1`: σr = 1 on every level; `nodrop`: the default "
-          "edge-aware windows with out-of-frame constraints kept.", "",
+          "edge-aware windows with out-of-frame constraints kept; `refine10`: the defaults, then a variational "
+          "refinement (α = 10, `accurate`'s).", "",
           curve_table(inter), "",
           "### The estimation loop's case: a 256×256 face box (interleaved, one thread)", "",
           box_table(inter), "",
