@@ -697,7 +697,8 @@ class TrackerOptions:
     # 0.41 and anger 0.35 → 0.37 — no clear gain for the extra code, not taken.  `accurate` uses 6
     # (anger 0.58 → 0.35 px, same model 0.41 → 0.26); `fast` keeps 3 (with one pass and the σ 5
     # window, 6 took anger 0.68 → 0.53 and the combination 0.42 → 0.38 but lost raise_brow's goal,
-    # 0.38 → 0.43, and raised the smile's crosstalk 0.17 → 0.21).
+    # 0.38 → 0.43, and raised the smile's crosstalk 0.17 → 0.21).  With `accurate`'s variational
+    # refinement of the flow: 3 steps raise_brow 0.39 / anger 0.45 px, 4: 0.46 / 0.32, 6: 0.43 / 0.30.
     warp_iterations: int = 3
     sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
     warp_step: int = 2                  # grid spacing (px) of the synthesis warp's fixed point
