@@ -30,7 +30,7 @@ Three loops in a reduced state (a full 3n-dimensional filter is too large, DESIG
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg as sla
@@ -916,7 +916,6 @@ class FaceTracker:
         """The first pass's head pose: the last one advanced by its last change (constant velocity)."""
         if not self.o.pose_prediction or self._pose_step is None:
             return self.pose
-        from dataclasses import replace
         p, (dx, dy, dls, dr) = self.pose, self._pose_step
         v0 = max(float(self.o.pose_prediction_px), 1e-9)
         w = float(np.clip(np.hypot(dx, dy) / v0 - 1.0, 0.0, 1.0))
@@ -928,7 +927,6 @@ class FaceTracker:
     def _pose_at(self, pose, center):
         """``pose`` translated so the placement patch's centre lands on ``center`` (a search's
         find), and how far that moved it (px)."""
-        from dataclasses import replace
         shift = np.asarray(center, dtype=np.float64) - pose.apply(self.template_center)
         return replace(pose, tx=pose.tx + shift[0], ty=pose.ty + shift[1]), float(np.hypot(*shift))
 
@@ -1197,7 +1195,6 @@ class WorkingScale:
         if s == 1.0:
             self.placement = placement
         else:
-            from dataclasses import replace
             w, h = placement.image_size
             self.placement = replace(
                 placement, image_size=(int(round(w * s)), int(round(h * s))), scale=placement.scale * s,
@@ -1221,7 +1218,6 @@ class WorkingScale:
         """``r`` in the video's pixels (landmarks, pose translation, innovation)."""
         if self.s == 1.0:
             return r
-        from dataclasses import replace
         tx, ty, scale, roll = r.pose
         return replace(r, landmarks_px=(np.asarray(r.landmarks_px) - self.o) / self.s,
                        pose=(tx / self.s, ty / self.s, scale, roll), innovation=r.innovation / self.s)
