@@ -47,9 +47,14 @@ def _roi_variants():
     from solver.estimation import TrackerOptions
     t = TrackerOptions()
     from solver.pipeline import QUALITY_PRESETS
-    presets = [(f"preset {name}", dict(p["flow_options"])) for name, p in QUALITY_PRESETS.items()]
-    return t.flow_levels, [("tracker", dict(t.flow_options))] + presets + [("plain", dict(edge=None)),
-                                                                          ("defaults", {})]
+    candidates = ([("tracker", dict(t.flow_options))]
+                  + [(f"preset {name}", dict(p["flow_options"])) for name, p in QUALITY_PRESETS.items()]
+                  + [("plain", dict(edge=None)), ("defaults", {})])
+    variants = []                 # each distinct call once (the tracker's defaults are `plain`)
+    for label, opts in candidates:
+        if all(opts != seen for _, seen in variants):
+            variants.append((label, opts))
+    return t.flow_levels, variants
 
 
 def _roi_frame(x):
