@@ -177,7 +177,7 @@ def main(argv=None) -> int:
         "bounded fit of the 36 shape keys to the true apex motion (no flow, no noise) — the identifiability "
         "limit of the muscle set; what limits *vertices*: *measured* = the flow's own last-pass vertex motion "
         "(mapped by 𝓜) at the same vertices; *span floor* = the best per-frame fit of the 36 shape keys to "
-        "the true motion, with any actuations / with actuations in the feed-forward's bounds [0, 1.5] (no "
+        "the true motion, with any actuations / with actuations in the feed-forward's bounds [−0.1, 1.5] (no "
         "estimate `U a` can do better).",
         "",
         "| case | clip by | landmarks px (goal) | Ψq̂ lm | vertices px (goal) | Ψq̂ v | measured / span floor "

@@ -22,7 +22,7 @@ Three loops in a reduced state (a full 3n-dimensional filter is too large, DESIG
   Kalman estimate; ``𝒢 = (R + BdᵀPcBd)⁻¹BdᵀPcAd`` from the steady-state Riccati equation
   (``scipy.linalg.solve_discrete_are``, solved off-line and cached, frame interval in the key).
   ``Q`` is the tracking error's energy (strain ``Ω²`` on q, kinetic ``I`` on q̇), ``R = ρ SᵀΩ²S``
-  the static strain energy of an actuation.  The feed-forward ``a_ff`` is the bounded (a ≥ 0)
+  the static strain energy of an actuation.  The feed-forward ``a_ff`` is the bounded (−0.1 ≤ a ≤ 1.5)
   actuation whose static response best matches the estimate's visible (x, y) displacement under a
   sparsity prior scaled by the estimate's own unexplained motion (``ModalEstimator.feedforward``),
   so a constant estimate equal to the static response of ``a*`` yields ``a*`` (acceptance test).
@@ -225,10 +225,13 @@ class EstimatorOptions:
     rho: float = 0.02                  # control weight R = ρ SᵀΩ²S
     ridge: float = 1e-6                # relative ridge of the feed-forward least squares
     hold_leak: float = 0.0             # per-frame shrink of the held estimate when no measurement
-    # Bounds of the feed-forward least squares: muscles pull, they do not push (a ≥ 0), and the
-    # working range's top.  Without the lower bound, 2-D-indistinguishable muscles trade off with
-    # opposite signs (crosstalk).  ``None`` = unconstrained.
-    feedforward_bounds: tuple | None = (0.0, 1.5)
+    # Bounds of the feed-forward least squares: muscles pull, they do not push, and the working
+    # range's top.  The lower bound is a little below 0 because the placement frame is neutral, not
+    # slack: a muscle can relax below its resting tone (DESIGN.md's working range reaches −0.5),
+    # under the same sparsity prior as a contraction (ModalEstimator.feedforward, "Relaxation").
+    # Without a lower bound, 2-D-indistinguishable muscles trade off with opposite signs
+    # (crosstalk).  ``None`` = unconstrained.
+    feedforward_bounds: tuple | None = (-0.1, 1.5)
     # Sparsity prior of the feed-forward (ModalEstimator.feedforward): most of the 36 muscles are
     # at rest in any expression, so a muscle is recruited only when the visible motion it would
     # explain stands out of the estimate's noise level σ̂.  Threshold λ_i = z σ̂ w_i; z = 0: off.
@@ -247,9 +250,10 @@ class EstimatorOptions:
     sparsity_group_share: float = 0.5
 
 
-def box_least_squares(N: np.ndarray, b: np.ndarray, lo: float, hi: float, x0=None,
+def box_least_squares(N: np.ndarray, b: np.ndarray, lo, hi, x0=None,
                       iterations: int = 8) -> np.ndarray:
-    """``argmin ½ aᵀNa − bᵀa`` subject to ``lo ≤ a ≤ hi`` (N symmetric positive definite).
+    """``argmin ½ aᵀNa − bᵀa`` subject to ``lo ≤ a ≤ hi`` (N symmetric positive definite;
+    ``lo``, ``hi`` scalars or one bound per variable).
 
     The lower bound is exact: with ``N = RᵀR`` (Cholesky) the problem is the non-negative least
     squares ``min ‖R(a − lo) − c‖`` with ``Rᵀc = b − N lo``, solved by Lawson–Hanson
@@ -264,21 +268,23 @@ def box_least_squares(N: np.ndarray, b: np.ndarray, lo: float, hi: float, x0=Non
     """
     from scipy.optimize import nnls
     n = len(b)
+    lo = np.broadcast_to(np.asarray(lo, dtype=np.float64), (n,))
+    hi = np.broadcast_to(np.asarray(hi, dtype=np.float64), (n,))
     if x0 is not None:
-        a = _box_warm_start(N, b, float(lo), float(hi), np.asarray(x0, dtype=np.float64))
+        a = _box_warm_start(N, b, lo, hi, np.asarray(x0, dtype=np.float64))
         if a is not None:
             return a
-    a = np.full(n, float(lo))
+    a = lo.copy()
     upper = np.zeros(n, bool)
     for _ in range(max(1, iterations)):
         free = ~upper
         Nf = N[np.ix_(free, free)]
-        rhs = b[free] - N[np.ix_(free, ~free)] @ np.full(int((~free).sum()), float(hi)) - Nf @ np.full(int(free.sum()), float(lo))
+        rhs = b[free] - N[np.ix_(free, ~free)] @ hi[~free] - Nf @ lo[free]
         R = np.linalg.cholesky(Nf).T
         c = sla.solve_triangular(R, rhs, trans="T")
         z, _ = nnls(R, c, maxiter=50 * n)
-        a = np.full(n, float(hi))
-        a[free] = lo + z
+        a = hi.copy()
+        a[free] = lo[free] + z
         over = free & (a > hi)
         grad = N @ np.clip(a, lo, hi) - b
         release = upper & (grad > 1e-12 * max(1.0, np.abs(b).max()))   # wants to go below hi
@@ -352,6 +358,14 @@ class ModalEstimator:
         N0 = S.T @ Wd @ S
         N = N0 + o.ridge * np.trace(N0) / len(N0) * np.eye(len(N0))
         self.N, self.Fb = N, S.T @ Wd                      # normal equations of the feed-forward
+        # Relaxation below the resting tone (a lower bound < 0) under the sparsity prior on |a|:
+        # a = a⁺ − a⁻ with a⁺, a⁻ ≥ 0, whose normal matrix [[N, −N], [−N, N]] is singular along
+        # a⁺ = a⁻; the ridge makes the split unique (a⁺ a⁻ = 0 at the minimum).
+        self._N_split = None
+        if o.feedforward_bounds is not None and o.feedforward_bounds[0] < 0:
+            n_a = len(N)
+            self._N_split = np.block([[N, -N], [-N, N]]) + (
+                max(o.ridge, 1e-9) * np.trace(N0) / n_a * np.eye(2 * n_a))
         self.Wd, self.n_visible = Wd, len(xy_rows)
         # Sparsity weights (feedforward): each muscle's visible static response norm ‖Ψ_xy S_i‖
         # (mm per unit actuation), or their mean for a prior uniform in actuation.
@@ -405,7 +419,7 @@ class ModalEstimator:
         """``a_ff``: the actuation whose static response best explains the visible (x, y)
         displacement of ``Ψ q`` within the feed-forward bounds, under a sparsity prior.
 
-        The MAP estimate ``argmin_a ½ ‖Ψ_xy (S a − q)‖² + Σ_i λ_i ε log(a_i + ε)`` on ``a ≥ 0``;
+        The MAP estimate ``argmin_a ½ ‖Ψ_xy (S a − q)‖² + Σ_i λ_i ε log(|a_i| + ε)`` on the bounds;
         it is the reference ``X_ref = [S a_ff, ·]`` that the regulator of Eq. 5.10–5.12 makes the
         synthesis model track, and through ``Bd a`` in :meth:`predict` (certainty equivalence) it is
         also the Kalman filter's input, so the prior shapes the estimate ``q̂`` as well.
@@ -417,7 +431,8 @@ class ModalEstimator:
           Facial expressions use few muscles: the log prior Σ log(a_i + ε) (a scale mixture that
           favours exact zeros) says so.  Its majorise–minimise step is a weighted L1 term with
           weights ``ε / (a_i + ε)`` at the current estimate (Candès, Wakin & Boyd 2008), i.e. the
-          linear term ``b → b − λ ⊙ w`` of :func:`box_least_squares` (a ≥ 0).  One step per frame,
+          linear term ``b → b − λ ⊙ w`` of :func:`box_least_squares` (a ≥ 0; for |a| see
+          "Relaxation").  One step per frame,
           at the previous frame's estimate: actuations change little in a frame interval.
         * **Threshold.**  ``λ_i = z σ̂ ‖Ψ_xy S_i‖``: a muscle at rest is recruited only when the
           estimate's unexplained displacement projected on its normalised visible response exceeds
@@ -451,13 +466,28 @@ class ModalEstimator:
           the orbicularis oculi alone or all three multi-part muscles measured the same (mean
           landmark RMS 0.262 / 0.261 px).  (A prior per part but a fresh MM start every frame —
           no memory of the previous choice — does not help: combination 0.45 px.)
+        * **Relaxation** (a lower bound below 0; ``feedforward_bounds = (−0.1, 1.5)``).  The
+          placement frame is taken as neutral, but a neutral face is not slack: its muscles hold a
+          resting tone and can relax below it, a small *negative* actuation relative to the
+          placement frame.  The prior is on ``|a|``: with ``a = a⁺ − a⁻`` (``a⁺ ∈ [0, hi]``,
+          ``a⁻ ∈ [0, −lo]``), each part has its own MM weights and the same threshold, so a relaxation
+          needs the same evidence as a contraction (the grouped prior of the muscle's parts
+          applies to contraction).  Round trip (``accurate``, perturbed model): a corrugator
+          relaxing under the lifted frontalis keeps the inner brows where the perturbed face puts
+          them, raise_brow's landmark RMS 0.43 → 0.38 px, the combination 0.36 → 0.32 px; the
+          left-only smile's largest inactive group 0.53 → 0.20, its ``_r`` / ``_l`` 0.11 → 0.05.
+          The same-model rows lose a little (raise_brow 0.12 → 0.21 px, all within their goals):
+          flow errors can now be explained by a relaxation too.  −0.15 measured 0.35 / 0.32 px but
+          the smile's orbicularis oris (relaxed at the bound) raised the left-only smile's inactive
+          group to 0.30; −0.2: 0.34 px / 0.40.  A prior 1.25× stronger on relaxation lost the
+          left-only smile's gain (0.53); 0.75× raised anger's and the smile's crosstalk (0.10, 0.20).
         * **Consequences.**  The estimator is scale-equivariant (σ̂ and the data scale together);
           an estimate that is *exactly* a static response has σ̂ = 0, so the prior vanishes and
           ``a*`` is recovered exactly (the acceptance test of Figure 5-11's loop (c)).
 
         Stateful: the prior is linearised at the previous call's result (one call per frame, from
         :meth:`control`; :meth:`reset` clears it).  ``sparsity = 0`` gives the plain bounded least
-        squares; unbounded feed-forward (``feedforward_bounds=None``) has no prior (it needs a ≥ 0).
+        squares; unbounded feed-forward (``feedforward_bounds=None``) has no prior (it needs bounds).
         """
         b = self.Fb @ q
         if self.o.feedforward_bounds is None:
@@ -468,15 +498,26 @@ class ModalEstimator:
         if self.o.sparsity > 0:
             r = q - self.model.S @ (self._span_solve @ q)          # outside the muscles' span
             lam = self.o.sparsity * float(np.sqrt(max(r @ self.Wd @ r, 0.0) / self.n_visible))
-        if lam > 0:
-            eps = self.o.sparsity_eps
-            ap = np.maximum(a_prev, 0.0)
-            mm = eps / (ap + eps)                        # MM weights of Σ log(a_i + ε)
-            if self._muscle_total is not None:           # ... mixed with those of Σ log(A_m + ε)
-                share = self.o.sparsity_group_share
-                mm = (1.0 - share) * mm + share * (eps / (self._muscle_total @ ap + eps))
-            b = b - lam * self._sparsity_w * mm
-        a = box_least_squares(self.N, b, lo, hi, x0=warm)
+        if lam <= 0:
+            a = box_least_squares(self.N, b, lo, hi, x0=warm)
+            self._ff_state = [a, a]
+            return a
+        eps = self.o.sparsity_eps
+        ap = np.maximum(a_prev, 0.0)
+        mm = eps / (ap + eps)                            # MM weights of Σ log(a_i + ε)
+        if self._muscle_total is not None:               # ... mixed with those of Σ log(A_m + ε)
+            share = self.o.sparsity_group_share
+            mm = (1.0 - share) * mm + share * (eps / (self._muscle_total @ ap + eps))
+        threshold = lam * self._sparsity_w
+        if self._N_split is None:
+            a = box_least_squares(self.N, b - threshold * mm, lo, hi, x0=warm)
+        else:                                            # a = a⁺ − a⁻ ("Relaxation")
+            mm_relax = eps / (np.maximum(-a_prev, 0.0) + eps)
+            n_a = len(b)
+            x0 = None if warm is None else np.concatenate([np.maximum(warm, 0.0), np.maximum(-warm, 0.0)])
+            z = box_least_squares(self._N_split, np.concatenate([b - threshold * mm, -b - threshold * mm_relax]),
+                                  0.0, np.concatenate([np.full(n_a, hi), np.full(n_a, -lo)]), x0=x0)
+            a = z[:n_a] - z[n_a:]
         self._ff_state = [a, a]
         return a
 

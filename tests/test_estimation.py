@@ -58,8 +58,9 @@ def test_acceptance_constant_estimate_yields_known_actuations(model):
     free = ModalEstimator(model, 1 / 30, options=EstimatorOptions(feedforward_bounds=None))
     rng = np.random.default_rng(4)
     for trial, est in enumerate([est, est, free, free]):
-        # Muscles pull (the default feed-forward is bounded below by 0); unbounded: any sign.
-        a_star = rng.uniform(0.0, 1.2, 36) if trial < 2 else rng.uniform(-0.5, 1.2, 36)
+        # Muscles pull or relax a little below tone (the default feed-forward's bounds are
+        # [−0.1, 1.5]); unbounded: any sign.
+        a_star = rng.uniform(-0.1, 1.2, 36) if trial < 2 else rng.uniform(-0.5, 1.2, 36)
         est.reset()
         x_hat = np.concatenate([model.S @ a_star, np.zeros(model.k)])
         for _ in range(40):                      # loop (c): the regulator drives the model
@@ -131,6 +132,22 @@ def test_box_least_squares_matches_scipy():
         assert got.min() >= 0.0 and got.max() <= 1.5
 
 
+def test_box_least_squares_with_a_bound_per_variable_matches_scipy():
+    from scipy.optimize import lsq_linear
+    rng = np.random.default_rng(9)
+    lo = np.where(rng.random(36) < 0.5, -0.1, 0.0)
+    hi = rng.uniform(0.2, 1.5, 36)
+    for _ in range(5):
+        A = rng.normal(size=(60, 36)) @ np.diag(np.logspace(0, -3, 36))
+        y = rng.normal(size=60)
+        ref = lsq_linear(A, y, bounds=(lo, hi), tol=1e-12, method="bvls").x
+        for x0 in (None, ref, np.zeros(36)):
+            got = box_least_squares(A.T @ A, A.T @ y, lo, hi, x0=x0)
+            assert 0.5 * np.sum((A @ got - y) ** 2) <= 0.5 * np.sum((A @ ref - y) ** 2) + 1e-9
+            assert (got >= lo).all() and (got <= hi).all()
+        assert (ref <= lo + 1e-9).any() and (ref >= hi - 1e-9).any()      # both bounds bind
+
+
 def test_box_least_squares_warm_start_gives_the_same_minimiser():
     rng = np.random.default_rng(11)
     for _ in range(6):
@@ -174,7 +191,8 @@ def test_sparsity_prior_suppresses_crosstalk_but_keeps_the_active_muscles(model)
 
 def test_sparsity_prior_is_scale_equivariant_and_vanishes_on_exact_static_responses(model):
     rng = np.random.default_rng(13)
-    est = ModalEstimator(model, 1 / 30)
+    # Scale-equivariant in a scale-free box (a ≥ 0); the default's relaxation bound −0.1 is absolute.
+    est = ModalEstimator(model, 1 / 30, options=EstimatorOptions(feedforward_bounds=(0.0, 1.5)))
     q = model.S @ rng.uniform(0, 0.2, 36) + 0.02 * rng.normal(size=model.k)
     est.reset()
     a1 = est.feedforward(q)
@@ -187,6 +205,44 @@ def test_sparsity_prior_is_scale_equivariant_and_vanishes_on_exact_static_respon
     a_star = rng.uniform(0.0, 1.2, 36)
     est.reset()
     assert np.allclose(est.feedforward(model.S @ a_star), a_star, atol=0.02 * a_star.max())
+    # ... and with the default bounds, relaxations (a < 0) included.
+    a_star = rng.uniform(-0.1, 1.2, 36)
+    default = ModalEstimator(model, 1 / 30)
+    assert np.allclose(default.feedforward(model.S @ a_star), a_star, atol=0.02 * a_star.max())
+
+
+def test_a_relaxed_muscle_is_recovered_under_the_prior_on_its_magnitude(model):
+    """feed-forward "Relaxation": a muscle relaxing below its resting tone (a < 0) is found on
+    the evidence a contraction needs; inactive muscles stay at rest in both directions."""
+    from solver.actuators import ACTUATOR_INDEX
+    rng = np.random.default_rng(15)
+    relax = ModalEstimator(model, 1 / 30)
+    pull = ModalEstimator(model, 1 / 30, options=EstimatorOptions(feedforward_bounds=(0.0, 1.5)))
+    plain = ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity=0.0))
+    assert relax.o.feedforward_bounds[0] < 0                 # relaxation is on by default
+    on = [ACTUATOR_INDEX[n] for n in ("frontalis_lateral_l", "frontalis_medial_l")]
+    co = ACTUATOR_INDEX["corrugator_supercilii_l"]
+    a_true = np.zeros(36)
+    a_true[on], a_true[co] = 0.8, -0.08
+    q_true = model.S @ a_true
+    off = np.setdiff1d(np.arange(36), on + [co])
+    for trial in range(4):
+        d = rng.normal(size=model.k)
+        q = q_true + d * 0.03 * np.sqrt((q_true @ relax.Wd @ q_true) / (d @ relax.Wd @ d))
+        out = []
+        for est in (relax, pull, plain):
+            est.reset()
+            for _ in range(3):
+                a = est.feedforward(q)
+            out.append(a)
+        a_relax, a_pull, a_plain = out
+        # (measured: −0.053 … −0.074 against the true −0.08)
+        assert -0.1 - 1e-12 <= a_relax[co] < -0.04, a_relax[co]
+        assert a_pull[co] == 0.0
+        assert a_relax.min() >= -0.1 - 1e-12
+        assert np.abs(a_relax[on] - 0.8).max() < 0.05
+        # Inactive muscles: |a| summed over 33 of them, measured 0.01–0.05 (plain bounded LS 0.5–0.8).
+        assert np.abs(a_relax[off]).sum() < 0.25 * np.abs(a_plain[off]).sum()
 
 
 def test_parts_of_one_muscle_share_their_prior(model):
