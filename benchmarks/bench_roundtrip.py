@@ -67,6 +67,10 @@ def _fmt_option(v) -> str:
     return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
 
 
+def _fmt_bounds(bounds) -> str:
+    return "none" if bounds is None else f"[{bounds[0]:g}, {bounds[1]:g}]".replace("-", "−")
+
+
 def _fmt_groups(d: dict) -> str:
     return " ".join(f"{g}:{v:.2f}" for g, v in sorted(d.items())) or "–"
 
@@ -165,7 +169,9 @@ def main(argv=None) -> int:
            f", parts of one muscle share {est_opts.sparsity_group_share:g} of their sparsity prior: "
            + ", ".join("/".join(g) for g in est_opts.sparsity_groups)) + "; "
         "`solver.pipeline.QUALITY_PRESETS`).  "
-        f"Feed-forward sparsity prior z = {est_opts.sparsity:g} (`EstimatorOptions.sparsity`, "
+        f"Feed-forward bounds {_fmt_bounds(est_opts.feedforward_bounds)} (`EstimatorOptions.feedforward_bounds`; "
+        "below 0: a muscle relaxing below its resting tone) and sparsity prior "
+        f"z = {est_opts.sparsity:g} (`EstimatorOptions.sparsity`, "
         f"{est_opts.sparsity_weighting} weighting; 0 = plain bounded least squares).",
         "",
         "Goals: landmark / interior-vertex 2-D RMS ≤ max(0.25 px, 10% of the motion RMS); pose ≤ 0.3 px, 0.3°, "
@@ -177,7 +183,7 @@ def main(argv=None) -> int:
         "bounded fit of the 36 shape keys to the true apex motion (no flow, no noise) — the identifiability "
         "limit of the muscle set; what limits *vertices*: *measured* = the flow's own last-pass vertex motion "
         "(mapped by 𝓜) at the same vertices; *span floor* = the best per-frame fit of the 36 shape keys to "
-        "the true motion, with any actuations / with actuations in the feed-forward's bounds [−0.1, 1.5] (no "
+        "the true motion, with any actuations / with actuations in the feed-forward's bounds (no "
         "estimate `U a` can do better).",
         "",
         "| case | clip by | landmarks px (goal) | Ψq̂ lm | vertices px (goal) | Ψq̂ v | measured / span floor "
