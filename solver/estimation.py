@@ -474,14 +474,19 @@ class ModalEstimator:
           needs the same evidence as a contraction (the grouped prior of the muscle's parts
           applies to contraction).  Round trip (``accurate``, perturbed model): a corrugator
           relaxing under the lifted frontalis keeps the inner brows where the perturbed face puts
-          them, raise_brow's landmark RMS 0.43 → 0.38 px, the combination 0.36 → 0.32 px; the
+          them, raise_brow's landmark RMS 0.43 → 0.38 px (two more noise/head-motion seeds:
+          0.43 → 0.38, 0.42 → 0.36), the combination 0.36 → 0.32 px (0.36 → 0.33, 0.37 → 0.35); the
           left-only smile's largest inactive group 0.53 → 0.20, its ``_r`` / ``_l`` 0.11 → 0.05.
           The same-model rows lose a little (raise_brow 0.12 → 0.21 px, all within their goals):
           flow errors can now be explained by a relaxation too.  −0.15 measured 0.35 / 0.32 px but
           the smile's orbicularis oris (relaxed at the bound) raised the left-only smile's inactive
-          group to 0.30; −0.2: 0.34 px / 0.40.  A prior 1.25× stronger on relaxation lost the
-          left-only smile's gain (0.53); 0.75× raised anger's and the smile's crosstalk (0.10, 0.20).
-        * **Consequences.**  The estimator is scale-equivariant (σ̂ and the data scale together);
+          group to 0.30; −0.2: 0.34 px / 0.40; −0.075 and −0.05 let the buccinator take the
+          left-only smile's corner instead (0.44, 0.47).  A prior 1.25× stronger on relaxation lost
+          the left-only smile's gain (0.53); 0.75× raised anger's and the smile's crosstalk (0.10,
+          0.20).  The sparsity z = 20 still measured best with relaxation (z 12 / 16 / 26: the
+          smile's crosstalk 0.30 / 0.19, the combination's landmarks 0.49 px at 26).
+        * **Consequences.**  The estimator is scale-equivariant (σ̂ and the data scale together)
+          while no bound is active (−0.1 is absolute: a relaxation at the bound stays there);
           an estimate that is *exactly* a static response has σ̂ = 0, so the prior vanishes and
           ``a*`` is recovered exactly (the acceptance test of Figure 5-11's loop (c)).
 
