@@ -745,6 +745,9 @@ class TrackerOptions:
     # window, 6 took anger 0.68 → 0.53 and the combination 0.42 → 0.38 but lost raise_brow's goal,
     # 0.38 → 0.43, and raised the smile's crosstalk 0.17 → 0.21).  With `accurate`'s variational
     # refinement of the flow: 3 steps raise_brow 0.39 / anger 0.45 px, 4: 0.46 / 0.32, 6: 0.43 / 0.30.
+    # With the feed-forward's relaxation (bounds −0.1 … 1.5), `fast` with 6: anger 0.68 → 0.53,
+    # the combination 0.40 → 0.35, raise_brow 0.30 → 0.36 and the smile's crosstalk 0.17 → 0.21 —
+    # no goal met or lost, about 4 % more time a frame; 4: 0.60 / 0.34 / 0.38 / 0.21.  Kept at 3.
     warp_iterations: int = 3
     sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
     warp_step: int = 2                  # grid spacing (px) of the synthesis warp's fixed point
