@@ -505,24 +505,24 @@ class ModalEstimator:
             lam = self.o.sparsity * float(np.sqrt(max(r @ self.Wd @ r, 0.0) / self.n_visible))
         if lam <= 0:
             a = box_least_squares(self.N, b, lo, hi, x0=warm)
-            self._ff_state = [a, a]
-            return a
-        eps = self.o.sparsity_eps
-        ap = np.maximum(a_prev, 0.0)
-        mm = eps / (ap + eps)                            # MM weights of Σ log(a_i + ε)
-        if self._muscle_total is not None:               # ... mixed with those of Σ log(A_m + ε)
-            share = self.o.sparsity_group_share
-            mm = (1.0 - share) * mm + share * (eps / (self._muscle_total @ ap + eps))
-        threshold = lam * self._sparsity_w
-        if self._N_split is None:
-            a = box_least_squares(self.N, b - threshold * mm, lo, hi, x0=warm)
-        else:                                            # a = a⁺ − a⁻ ("Relaxation")
-            mm_relax = eps / (np.maximum(-a_prev, 0.0) + eps)
-            n_a = len(b)
-            x0 = None if warm is None else np.concatenate([np.maximum(warm, 0.0), np.maximum(-warm, 0.0)])
-            z = box_least_squares(self._N_split, np.concatenate([b - threshold * mm, -b - threshold * mm_relax]),
-                                  0.0, np.concatenate([np.full(n_a, hi), np.full(n_a, -lo)]), x0=x0)
-            a = z[:n_a] - z[n_a:]
+        else:
+            eps = self.o.sparsity_eps
+            ap = np.maximum(a_prev, 0.0)
+            mm = eps / (ap + eps)                        # MM weights of Σ log(a_i + ε)
+            if self._muscle_total is not None:           # ... mixed with those of Σ log(A_m + ε)
+                share = self.o.sparsity_group_share
+                mm = (1.0 - share) * mm + share * (eps / (self._muscle_total @ ap + eps))
+            threshold = lam * self._sparsity_w
+            if self._N_split is None:
+                a = box_least_squares(self.N, b - threshold * mm, lo, hi, x0=warm)
+            else:                                        # a = a⁺ − a⁻ ("Relaxation")
+                mm_relax = eps / (np.maximum(-a_prev, 0.0) + eps)
+                n_a = len(b)
+                x0 = None if warm is None else np.concatenate([np.maximum(warm, 0.0), np.maximum(-warm, 0.0)])
+                z = box_least_squares(self._N_split,
+                                      np.concatenate([b - threshold * mm, -b - threshold * mm_relax]),
+                                      0.0, np.concatenate([np.full(n_a, hi), np.full(n_a, -lo)]), x0=x0)
+                a = z[:n_a] - z[n_a:]
         self._ff_state = [a, a]
         return a
 
