@@ -465,7 +465,11 @@ class ModalEstimator:
           0.44 while the orbital relaxes, vertex RMS 0.25 → 0.29 px); s = ¾: 0.27 px.  Grouping
           the orbicularis oculi alone or all three multi-part muscles measured the same (mean
           landmark RMS 0.262 / 0.261 px).  (A prior per part but a fresh MM start every frame —
-          no memory of the previous choice — does not help: combination 0.45 px.)
+          no memory of the previous choice — does not help: combination 0.45 px.)  Sharing the prior
+          within each of the thesis's muscle groups (Fig. 6-6, per side; with the relaxation) took
+          the smile's crosstalk from 0.19 to 0.11 on the round trip's clips, but on two more
+          noise/head-motion seeds the left-only smile lost its lip-down group (r 0.92 → 0.51,
+          0.95 → 0.85) and the combination's crosstalk rose on one (0.16 → 0.21): not taken.
         * **Relaxation** (a lower bound below 0; ``feedforward_bounds = (−0.1, 1.5)``).  The
           placement frame is taken as neutral, but a neutral face is not slack: its muscles hold a
           resting tone and can relax below it, a small *negative* actuation relative to the
