@@ -248,8 +248,8 @@ def _reference_table(pairs, quality) -> str:
         "ms/frame |",
         "|---|---|---|---|---|---|",
     ]
+    leak = lambda d: max(d.values(), default=0.0)  # noqa: E731
     for s, r in pairs:
-        leak = lambda d: max(d.values(), default=0.0)  # noqa: E731
         lines.append(
             f"| {s['case']} | {s['lm_rms']:.2f} → {r['lm_rms']:.2f} ({r['lm_goal']:.2f}) "
             f"{y(r['lm_rms'] <= r['lm_goal'])} | "

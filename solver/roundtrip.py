@@ -473,7 +473,7 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     # What limits v_err: (1) the measurement itself — the flow's last-pass vertex motion, mapped
     # by 𝓜, at the same vertices; (2) the span — the best per-frame least-squares fit of the 36
     # shape keys' visible motion to the true motion, the floor of any estimate U a: with any a,
-    # and with a in the feed-forward's bounds (muscles pull; they relax at most 0.1 below tone).
+    # and with a in the feed-forward's bounds (``EstimatorOptions.feedforward_bounds``).
     v_meas = v_low_info_share = float("nan")
     if "measured" in out:
         mi = np.asarray(out["measured_idx"])

@@ -87,7 +87,6 @@ def test_noise_free_render_is_tracked_throughout(tmp_path):
     assert s["lm_rms"] < 0.5 * s["lm_motion_rms"], s
 
 
-
 @pytest.mark.slow
 def test_default_preset_follows_angers_small_brow_and_lid_motions(tmp_path):
     """Anger (AU4 + AU7 + AU23) moves small patches: the inner brows together and down, the lids
@@ -106,6 +105,7 @@ def test_default_preset_follows_angers_small_brow_and_lid_motions(tmp_path):
     assert s["frames_failed"] == 0
     assert s["lm_rms"] <= 0.6, s
     assert all(v >= 0.9 for v in s["r"].values()), s["r"]
+
 
 def test_generator_inverts_a_strong_stretch_exactly():
     """The clip generator's backward warp solves p + D(p) = q where the plain fixed-point
