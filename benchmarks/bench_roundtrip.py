@@ -178,7 +178,12 @@ def main(argv=None) -> int:
         "0.3%; active groups r ≥ 0.9; inactive groups' peak ≤ 15% of the top active group's peak; left-only "
         "smile: `_r` peak ≤ 15% of `_l`.",
         "",
-        "Extra columns: *Ψq̂ lm*, *Ψq̂ v* = landmark and vertex RMS of the Kalman estimate itself (modal "
+        "*landmarks* are the shape keys' `U a` (what the .blend shows); *vertices* are the reported "
+        "displacements: `U a` plus, at each measured vertex, the posterior share of the measured motion it "
+        "does not explain (`TrackerOptions.residual_motion`).  "
+        "Extra columns: *observed lm* = the landmarks of those displacements; *U a v* = the vertices of "
+        "the shape keys alone; "
+        "*Ψq̂ lm*, *Ψq̂ v* = landmark and vertex RMS of the Kalman estimate itself (modal "
         "basis) instead of the shape keys `U a`; *exact-fit leak* = the largest inactive group of the best "
         "bounded fit of the 36 shape keys to the true apex motion (no flow, no noise) — the identifiability "
         "limit of the muscle set; what limits *vertices*: *measured* = the flow's own last-pass vertex motion "
@@ -186,17 +191,18 @@ def main(argv=None) -> int:
         "the true motion, with any actuations / with actuations in the feed-forward's bounds (no "
         "estimate `U a` can do better).",
         "",
-        "| case | clip by | landmarks px (goal) | Ψq̂ lm | vertices px (goal) | Ψq̂ v | measured / span floor "
-        "(any a / bounded a) | pose px / ° / % | r active groups | inactive peak / top | exact-fit leak | R/L | "
-        "failed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| case | clip by | landmarks px (goal) | observed lm | Ψq̂ lm | vertices px (goal) | U a v | Ψq̂ v | "
+        "measured / span floor (any a / bounded a) | pose px / ° / % | r active groups | inactive peak / top | "
+        "exact-fit leak | R/L | failed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in rows:
         o = s["ok"]
         lr = f"{s['lr_ratio']:.2f} {y(o['lr'])}" if s["case"] == "smile_left" else "–"
         lines.append(
             f"| {s['case']} | {s['kind']} | {s['lm_rms']:.2f} ({s['lm_goal']:.2f}) {y(o['lm'])} | "
-            f"{s['lm_modal_rms']:.2f} | {s['v_rms']:.2f} ({s['v_goal']:.2f}) {y(o['v'])} | {s['v_modal_rms']:.2f} | "
+            f"{s['lm_observed_rms']:.2f} | {s['lm_modal_rms']:.2f} | {s['v_rms']:.2f} ({s['v_goal']:.2f}) {y(o['v'])} | "
+            f"{s['v_muscles_rms']:.2f} | {s['v_modal_rms']:.2f} | "
             f"{s['v_measured_rms']:.2f} / {s['v_span_rms']:.2f} / {s['v_span_bounded_rms']:.2f} | "
             f"{s['pose_t']:.2f} / {s['pose_r']:.2f} / {s['pose_s']:.2f} {y(o['pose'])} | "
             f"{_fmt_groups(s['r'])} {y(o['r'])} | {_fmt_groups(s['leak'])} {y(o['leak'])} | "

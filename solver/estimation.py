@@ -663,8 +663,10 @@ class FrameResult:
 
     actuations: np.ndarray          # (36,) clipped to the working range
     modal: np.ndarray               # (k,) Kalman estimate in the physics' eigen-coordinates
-    displacements: np.ndarray       # (n, 3) mm = U @ actuations (what Blender shows)
-    landmarks_px: np.ndarray        # (14, 2) in LANDMARK_NAMES order
+    # (n, 3) mm: U @ actuations (what Blender shows) plus, with ``residual_motion``, the measured
+    # motion the muscles do not explain (FaceTracker.residual_motion)
+    displacements: np.ndarray
+    landmarks_px: np.ndarray        # (14, 2) in LANDMARK_NAMES order, of the face U a (as Blender)
     pose: tuple                     # (tx, ty, scale, roll_deg)
     innovation: float               # RMS innovation of the measured vertices (px)
     confidence: float               # [0, 1]
@@ -759,6 +761,11 @@ class TrackerOptions:
     huber_px: float = 1.0               # Huber knee of the robust correction, px
     robust_passes: int = 2              # IRLS passes of the robust correction (0 = plain Kalman)
     feedforward_on: str = "measured"    # "measured" vertices or "all" vertices for a_ff's fit
+    # The displacements report the observed motion: the muscles' response U a plus, at each
+    # measured vertex, the posterior share of the measured motion it does not explain
+    # (:meth:`FaceTracker.residual_motion`).  False: exactly U a, what the shape keys show.
+    # (The landmarks are always U a's, as the .blend shows them.)
+    residual_motion: bool = True
     iterations: int = 2                 # at most this many analysis-by-synthesis passes per frame
     iteration_tol_px: float = 0.1       # ... stopping when a pass moves the estimate less (RMS px)
     # The head pose the first pass starts from: the last pose advanced by its last frame-to-frame
@@ -863,6 +870,7 @@ class FaceTracker:
         self._last_gray = None
         self._pose_step = None            # last frame-to-frame pose change (tx, ty, log s, roll)
         self._last_ok_pose = None
+        self._residual_px = None
 
     @property
     def clipped_count(self) -> int:
@@ -1080,6 +1088,8 @@ class FaceTracker:
         # cannot set an unreachable reference for the confidence's coverage.
         info = a_ + c_
         self.last_measurement_info = info     # (v,) its information (trace, px⁻²), diagnostics
+        self._last_info_px = (a_, b_, c_)     # Λm⁻¹ per vertex (placement px⁻²), for residual_motion
+        self._last_robust = None              # IRLS weights of the last correction (None: all 1)
         return {"y": y, "W3": W3, "Mlin": Mlin, "pose": new_pose, "photometric": photometric,
                 "info": info}
 
@@ -1089,6 +1099,7 @@ class FaceTracker:
         self._last_gray = g
         self.frames += 1
         self.last_measurement = None          # (set by _measure; stays None while searching)
+        self._residual_px = None              # (set after a used frame's control, residual_motion)
         k = self.rm.k
         m = self.mapping
         est = self.est
@@ -1126,10 +1137,11 @@ class FaceTracker:
             if center is not None and score >= self.o.search_threshold:
                 found, shift_px = self._pose_at(base_pose, center)
                 if shift_px > self.o.search_min_shift_px:
-                    first = a, est.x.copy(), est.P.copy()
+                    first = a, est.x.copy(), est.P.copy(), self._measurement_state()
                     a = self._analyse_frame(g, found, base_disp, x_prior, P_prior, flow, cov)
                     if a["confidence"] <= first[0]["confidence"]:
-                        a, est.x, est.P = first
+                        a, est.x, est.P, kept = first
+                        self._measurement_state(kept)
         new_pose, confidence, innovation = a["pose"], a["confidence"], a["innovation"]
         success = confidence >= self.o.confidence_threshold
         if success:
@@ -1154,7 +1166,52 @@ class FaceTracker:
         est.a, est._a_raw = est.control(est.x)
         est.advance_model()
         self._prev_disp_px = self._disp_px(est.x[:k])
+        if success and self.o.residual_motion and self.last_measurement is not None:
+            self._residual_px = self.residual_motion(est.a)
         return self._result(est.a, innovation, confidence, success)
+
+    @property
+    def residual_mm(self) -> np.ndarray | None:
+        """(v, 2) mm at :attr:`meas_idx`: what the last frame's displacements add to ``U a``
+        (:meth:`residual_motion`; ``None``: nothing, the frame was not used or the option is off)."""
+        return None if self._residual_px is None else self._residual_px @ self.L_inv.T
+
+    def _measurement_state(self, restore=None):
+        """The last measurement as :meth:`residual_motion` reads it (get, or set from ``restore``)."""
+        names = ("last_measurement", "last_measurement_info", "_last_info_px", "_last_robust")
+        if restore is None:
+            return tuple(getattr(self, n, None) for n in names)
+        for n, v in zip(names, restore):
+            setattr(self, n, v)
+
+    def residual_motion(self, a: np.ndarray) -> np.ndarray:
+        """(v, 2) placement px at the measured vertices: the posterior share of the last
+        measurement's vertex motion (§5.3's fine level, mapped by 𝓜) that the muscles' response
+        ``U a`` does not explain.
+
+        The generic face is not the face in the video, so its 36 static responses leave a residual
+        ``r = y − U a`` that is partly the face's own motion and partly the flow's error.  Taking
+        ``U a`` as a prior on the vertex's motion with isotropic variance ``σu²`` and the
+        measurement ``y`` with its covariance ``Λm`` (the flow's, mapped by 𝓜, with the model
+        floor; divided by the robust correction's weight), the posterior mean is
+        ``U a + σu² (σu² I + Λm)⁻¹ r``.  ``σu²`` is the frame's own mean squared residual per
+        component (robust-weighted): small where the muscles explain the motion (the generic face
+        itself in a video), so the report stays ``U a``; as large as the mismatch otherwise.
+        """
+        mi = self.meas_idx
+        disp = (self.rm.U @ a).reshape(-1, 3)[mi, :2] @ self.L.T
+        r = self.last_measurement - disp
+        a_, b_, c_ = self._last_info_px
+        w = np.ones(len(mi)) if self._last_robust is None else np.maximum(self._last_robust, 1e-6)
+        su2 = float((w * (r * r).sum(1)).sum() / max(2.0 * w.sum(), 1e-300))
+        if su2 <= 0.0:
+            return np.zeros_like(r)
+        # Λm = (Λm⁻¹)⁻¹ / w, then G = σu² (σu² I + Λm)⁻¹ applied to r (closed-form 2×2).
+        det = np.maximum(a_ * c_ - b_ * b_, 1e-24)
+        la, lb, lc = c_ / det / w + su2, -b_ / det / w, a_ / det / w + su2
+        det = la * lc - lb * lb
+        rx, ry = r[:, 0], r[:, 1]
+        return su2 * np.stack([(lc * rx - lb * ry) / det, (la * ry - lb * rx) / det], 1)
 
     def _analyse_frame(self, g, base_pose, base_disp, x_prior, P_prior, flow, cov) -> dict:
         """The passes of one frame from the prior, starting at ``base_pose``/``base_disp``, and the
@@ -1183,6 +1240,7 @@ class FaceTracker:
                 if np.all(wr > 0.999):
                     break
                 est.correct_reweighted(wr)      # = correct(Cq, y, W3·wr) from the prior
+                self._last_robust = wr
             if ms["photometric"] <= 0.0:
                 break                      # nothing face-like there: do not iterate on garbage
             new_disp = self._disp_px(est.x[:k])
@@ -1216,7 +1274,11 @@ class FaceTracker:
     def _result(self, a, innovation, confidence, success) -> FrameResult:
         n = self.mapping.n_vertices
         disp = (self.rm.U @ a).reshape(n, 3)
+        # The landmarks are the synthesised face's (U a): the .blend's shape keys must put them
+        # where the CSV says (issue 6); the displacements add the observed residual.
         lm = self.mapping.vertex_px[self.lm_idx] + disp[self.lm_idx, :2] @ self.L.T
+        if self._residual_px is not None:
+            disp[self.meas_idx, :2] += self.residual_mm
         return FrameResult(actuations=np.array(a, dtype=np.float64),
                            modal=self.rm.to_modes @ self.est.x[:self.rm.k],
                            displacements=disp, landmarks_px=self.pose.apply(lm),

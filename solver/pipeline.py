@@ -147,21 +147,29 @@ class ConversionResult:
     clipped_actuations: int = 0
     quality: str = DEFAULT_QUALITY
     requested_end: int | None = None      # the range's last frame as asked for
-    # (T, n, 3) mm as read from a result file; a conversion keeps none (see displacements)
+    # (T, n, 3) mm as read from a result file; a conversion keeps only its residual (below)
     stored_displacements: np.ndarray | None = None
+    # What the tracker's displacements add to U a at its measured vertices (FaceTracker.residual_mm)
+    residual_vertices: np.ndarray | None = None      # (v,) vertex indices
+    residual_mm: np.ndarray | None = None            # (T, v, 2) float16 mm
 
     @property
     def displacements(self) -> np.ndarray | None:
-        """(T, n, 3) mm vertex displacements: the tracker's are exactly ``U a`` (the static
-        responses the shape keys hold), so a conversion derives them from the actuations on
-        demand instead of keeping 15 kB a frame (1.6 GB for an hour of video) it rarely needs."""
+        """(T, n, 3) mm vertex displacements as the tracker reported them: ``U a`` (the static
+        responses the shape keys hold) plus the measured motion they do not explain at the
+        measured vertices.  A conversion keeps only the latter, in half precision (4.5 kB a frame
+        instead of 15 kB: 0.5 GB for an hour of video at 30 frames/s), and derives the rest from
+        the actuations on demand."""
         if self.stored_displacements is not None:
             return self.stored_displacements
         if self.physics is None:
             return None
         a = np.asarray(self.actuations, dtype=np.float32)
         U = np.asarray(self.physics.U, dtype=np.float32)
-        return (a @ U.T).reshape(len(a), -1, 3)
+        d = (a @ U.T).reshape(len(a), -1, 3)
+        if self.residual_mm is not None:
+            d[:, self.residual_vertices, :2] += self.residual_mm.astype(np.float32)
+        return d
 
     @property
     def frames_failed(self) -> int:
@@ -350,6 +358,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
     innovation = np.zeros(n_total, np.float32)
     confidence = np.zeros(n_total, np.float32)
     success = np.zeros(n_total, bool)
+    residual = None                      # (n_total, v, 2) once the tracker exists
 
     frames_q: queue.Queue = queue.Queue(maxsize=8)
     stop = threading.Event()
@@ -376,6 +385,8 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
             t0 = time.perf_counter()
             if tracker is None:
                 tracker = FaceTracker(model, physics, working.placement, gray, video.fps, **options)
+                if tracker.o.residual_motion:
+                    residual = np.zeros((n_total, len(tracker.meas_idx), 2), np.float16)
                 result = None
             else:
                 result = working.result(tracker.step(gray))
@@ -398,6 +409,8 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
                 innovation[row] = result.innovation
                 confidence[row] = result.confidence
                 success[row] = result.success
+                if residual is not None and tracker.residual_mm is not None:
+                    residual[row] = tracker.residual_mm
             row += 1
             if progress is not None:
                 elapsed = time.perf_counter() - t_loop
@@ -416,7 +429,9 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
         pose=pose[sl], innovation=innovation[sl], confidence=confidence[sl], success=success[sl],
         placement=placement, model=model, physics=physics, landmarks=landmarks, timings=timings,
         auto_placed=auto, clipped_actuations=int(getattr(tracker, "clipped_count", 0)), quality=quality,
-        requested_end=int(end))
+        requested_end=int(end),
+        residual_vertices=None if residual is None else tracker.meas_idx.copy(),
+        residual_mm=None if residual is None else residual[sl])
 
 
 def metadata(result: ConversionResult, *, facsplus_version: str, blender_version: str | None,

@@ -449,6 +449,13 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     lm_q = [Pose(*out["pose"][i], center=tracker.pose0.center).apply(
         tracker.mapping.vertex_px[lm_idx] + modal_v[i, lm_idx]) for i in range(T)]
     lm_modal_rms = float(np.sqrt(((np.array(lm_q) - clip.landmarks_px) ** 2).sum(-1).mean()))
+    # ... and from the reported (observed) displacements: the landmarks are the shape keys' U a,
+    # as the .blend shows them; the displacements add the measured motion the muscles do not
+    # explain (``TrackerOptions.residual_motion``).
+    obs = out["displacements"][:, :, :2] @ tracker.L.T
+    lm_obs = [Pose(*out["pose"][i], center=tracker.pose0.center).apply(
+        tracker.mapping.vertex_px[lm_idx] + obs[i, lm_idx]) for i in range(T)]
+    lm_observed_rms = float(np.sqrt(((np.array(lm_obs) - clip.landmarks_px) ** 2).sum(-1).mean()))
     lm_motion = clip.landmarks_px - clip.landmarks_px[0]
     lm_motion_rms = float(np.sqrt((lm_motion ** 2).sum(-1).mean()))
     # Vertex non-rigid 2-D motion at the analysis mesh's vertices (placement px).
@@ -458,7 +465,8 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     truth_v = np.stack([cv2.remap(clip.field[i], (vpx[:, 0] - x0).astype(np.float32)[None],
                                   (vpx[:, 1] - y0).astype(np.float32)[None], cv2.INTER_LINEAR)[0]
                         for i in range(T)])
-    est_v = out["displacements"][:, :, :2] @ tracker.L.T
+    est_v = obs
+    ua = (out["actuations"] @ np.asarray(tracker.rm.U).T).reshape(T, -1, 3)[:, :, :2] @ tracker.L.T
     # Interior vertices: seen by the camera, not on the mesh rim or the mouth seam, where the 2-D
     # image motion itself is ill-defined (silhouette, lips parting).
     seen = m.support > 1.0
@@ -469,6 +477,7 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     v_err = float(np.sqrt(((est_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
     # The same vertices from the Kalman estimate itself (Ψ q̂), as for the landmarks above.
     v_modal = float(np.sqrt(((modal_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
+    v_muscles = float(np.sqrt(((ua - truth_v)[:, seen] ** 2).sum(-1).mean()))
     v_motion = float(np.sqrt((truth_v[:, seen] ** 2).sum(-1).mean()))
     # What limits v_err: (1) the measurement itself — the flow's last-pass vertex motion, mapped
     # by 𝓜, at the same vertices; (2) the span — the best per-frame least-squares fit of the 36
@@ -533,8 +542,9 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     g_fit = G @ a_fit
     g_apex = np.abs(gt[apex]).max()
     fit_leak = float(max([abs(g_fit[g]) for g in range(G.shape[0]) if not active[g]] or [0.0]) / max(g_apex, 1e-9))
-    res = dict(lm_rms=lm_rms, lm_modal_rms=lm_modal_rms, lm_motion_rms=lm_motion_rms, fit_leak=fit_leak,
-               v_rms=v_err, v_modal_rms=v_modal, v_motion_rms=v_motion, v_measured_rms=v_meas, v_span_rms=v_span,
+    res = dict(lm_rms=lm_rms, lm_modal_rms=lm_modal_rms, lm_observed_rms=lm_observed_rms,
+               lm_motion_rms=lm_motion_rms, fit_leak=fit_leak,
+               v_rms=v_err, v_modal_rms=v_modal, v_muscles_rms=v_muscles, v_motion_rms=v_motion, v_measured_rms=v_meas, v_span_rms=v_span,
                v_span_bounded_rms=v_span_bounded, v_low_info_share=v_low_info_share,
                pose_t=pose_t, pose_r=pose_r, pose_s=pose_s, r=r, leak=leak,
                frames_failed=int((~out["success"]).sum()), clipped=int(tracker.clipped_count))

@@ -89,6 +89,14 @@ def test_convert_writes_every_output(main, smile_take, tmp_path, capfd, monkeypa
         np.testing.assert_allclose(z["actuations"][:, ACTUATOR_IDS.index("zygomatic_major_l")],
                                    cols["act_zygomatic_major_l"], atol=1e-4)
         assert json.loads(str(z["metadata_json"]))["model_hash"] == meta["model_hash"]
+        # The observed displacements: U a plus the measured residual in x and y, which the
+        # conversion keeps (in half precision) rather than dropping.
+        from solver.facemodel import generic_face
+        from solver.physics import face_physics
+        U = face_physics(generic_face()).U
+        extra = z["displacements"] - (z["actuations"] @ U.T).reshape(N_FRAMES, -1, 3)
+        assert np.abs(extra[..., 2]).max() < 1e-5 and np.abs(extra[0]).max() == 0.0
+        assert 1e-3 < np.abs(extra[..., :2]).max() < 1.0
 
 
 def test_range_and_start_rules(main, smile_take, tmp_path, capfd):

@@ -42,15 +42,55 @@ def test_contract_shapes_and_neutral_frame(scene):
     r = tr.step(ref)
     assert r.actuations.shape == (36,) and r.modal.shape == (physics.modes.shape[1],)
     assert r.displacements.shape == (len(model.vertices), 3) and r.landmarks_px.shape == (14, 2)
-    # What Blender shows: landmarks = pose ∘ project(fitted + U a), displacements = U a.
-    assert np.allclose(r.displacements.ravel(), physics.U @ r.actuations)
+    # What Blender shows: landmarks = pose ∘ project(fitted + U a); the displacements are U a plus
+    # the observed residual, in x and y of the measured vertices only.
+    Ua = (physics.U @ r.actuations).reshape(-1, 3)
     pose = Pose(*r.pose, center=tr.pose0.center)
-    lm = pose.apply(placement.project((placement.vertices + r.displacements)[[model.landmarks[n] for n in LANDMARK_NAMES]]))
+    lm = pose.apply(placement.project((placement.vertices + Ua)[[model.landmarks[n] for n in LANDMARK_NAMES]]))
     assert np.allclose(lm, r.landmarks_px, atol=1e-6)
+    extra = r.displacements - Ua
+    assert np.allclose(extra[:, 2], 0.0)
+    unmeasured = np.setdiff1d(np.arange(len(Ua)), tr.meas_idx)
+    assert np.allclose(extra[unmeasured], 0.0)
+    assert np.allclose(extra[tr.meas_idx, :2], tr.residual_mm)
     with pytest.raises(EstimationError):
         tr.step(ref[:-2])
     with pytest.raises(EstimationError):
         FaceTracker(model, physics, placement, ref, 0.0)
+
+
+def test_residual_motion_is_the_posterior_mean_of_the_muscles_response_and_the_measurement(scene):
+    """§5.3's fine level: U a as a prior of variance σu² (the frame's own mean squared residual)
+    and the measurement with its covariance Λm give U a + σu² (σu² I + Λm)⁻¹ (y − U a)."""
+    model, physics, placement, ref = scene
+    tr = FaceTracker(model, physics, placement, ref, 30.0)
+    rng = np.random.default_rng(7)
+    v = len(tr.meas_idx)
+    a = np.zeros(36)
+    a[3] = 0.4
+    Ua_px = (physics.U @ a).reshape(-1, 3)[tr.meas_idx, :2] @ tr.L.T
+    r = rng.normal(0.0, 0.3, (v, 2))
+    # A random positive-definite information per vertex; vertex 0 measured almost perfectly,
+    # vertex 1 hardly at all, vertex 2 an outlier the robust correction down-weighted to nothing.
+    A = rng.normal(size=(v, 2, 2))
+    info = A @ A.transpose(0, 2, 1) + 0.5 * np.eye(2)
+    info[0], info[1] = 1e8 * np.eye(2), 1e-8 * np.eye(2)
+    robust = np.ones(v)
+    robust[2] = 0.0
+    tr.last_measurement = Ua_px + r
+    tr._last_info_px = (info[:, 0, 0], info[:, 0, 1], info[:, 1, 1])
+    tr._last_robust = robust
+    got = tr.residual_motion(a)
+    w = np.maximum(robust, 1e-6)
+    su2 = (w * (r ** 2).sum(1)).sum() / (2 * w.sum())
+    Lm = np.linalg.inv(info) / w[:, None, None]
+    want = np.einsum("vij,vj->vi", su2 * np.linalg.inv(su2 * np.eye(2) + Lm), r)
+    assert np.allclose(got, want, rtol=1e-6, atol=1e-9)
+    assert np.allclose(got[0], r[0], atol=1e-6)          # a perfect measurement is taken whole
+    assert np.abs(got[1:3]).max() < 1e-6                 # an unmeasured or rejected one not at all
+    # Where the muscles explain the measurement exactly, nothing is added.
+    tr.last_measurement = Ua_px.copy()
+    assert np.abs(tr.residual_motion(a)).max() < 1e-12
 
 
 def test_recovers_a_synthetic_head_similarity(scene):

@@ -44,6 +44,10 @@ def test_perturbed_smile_round_trip(tmp_path):
     # of U a to it leaves a tenth of a pixel), and the flow's own measurement is finite.
     assert s["v_span_rms"] > 0.1, s["v_span_rms"]
     assert np.isfinite(s["v_measured_rms"]) and s["v_measured_rms"] < 1.0
+    # The reported displacements add the measured motion the muscles do not explain: closer to
+    # the truth than the shape keys alone, whose landmarks are the reported ones.
+    assert s["v_rms"] < 0.9 * s["v_muscles_rms"], s
+    assert s["lm_observed_rms"] < s["lm_rms"], s
 
 
 @pytest.mark.slow
