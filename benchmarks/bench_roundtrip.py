@@ -201,8 +201,8 @@ def main(argv=None) -> int:
         lr = f"{s['lr_ratio']:.2f} {y(o['lr'])}" if s["case"] == "smile_left" else "–"
         lines.append(
             f"| {s['case']} | {s['kind']} | {s['lm_rms']:.2f} ({s['lm_goal']:.2f}) {y(o['lm'])} | "
-            f"{s['lm_observed_rms']:.2f} | {s['lm_modal_rms']:.2f} | {s['v_rms']:.2f} ({s['v_goal']:.2f}) {y(o['v'])} | "
-            f"{s['v_muscles_rms']:.2f} | {s['v_modal_rms']:.2f} | "
+            f"{s['lm_observed_rms']:.2f} | {s['lm_modal_rms']:.2f} | "
+            f"{s['v_rms']:.2f} ({s['v_goal']:.2f}) {y(o['v'])} | {s['v_muscles_rms']:.2f} | {s['v_modal_rms']:.2f} | "
             f"{s['v_measured_rms']:.2f} / {s['v_span_rms']:.2f} / {s['v_span_bounded_rms']:.2f} | "
             f"{s['pose_t']:.2f} / {s['pose_r']:.2f} / {s['pose_s']:.2f} {y(o['pose'])} | "
             f"{_fmt_groups(s['r'])} {y(o['r'])} | {_fmt_groups(s['leak'])} {y(o['leak'])} | "

@@ -544,7 +544,8 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     fit_leak = float(max([abs(g_fit[g]) for g in range(G.shape[0]) if not active[g]] or [0.0]) / max(g_apex, 1e-9))
     res = dict(lm_rms=lm_rms, lm_modal_rms=lm_modal_rms, lm_observed_rms=lm_observed_rms,
                lm_motion_rms=lm_motion_rms, fit_leak=fit_leak,
-               v_rms=v_err, v_modal_rms=v_modal, v_muscles_rms=v_muscles, v_motion_rms=v_motion, v_measured_rms=v_meas, v_span_rms=v_span,
+               v_rms=v_err, v_modal_rms=v_modal, v_muscles_rms=v_muscles, v_motion_rms=v_motion,
+               v_measured_rms=v_meas, v_span_rms=v_span,
                v_span_bounded_rms=v_span_bounded, v_low_info_share=v_low_info_share,
                pose_t=pose_t, pose_r=pose_r, pose_s=pose_s, r=r, leak=leak,
                frames_failed=int((~out["success"]).sum()), clipped=int(tracker.clipped_count))
