@@ -755,6 +755,10 @@ class TrackerOptions:
     # the combination 0.40 → 0.35, raise_brow 0.30 → 0.36 and the smile's crosstalk 0.17 → 0.21 —
     # no goal met or lost, about 4 % more time a frame; 4: 0.60 / 0.34 / 0.38 / 0.21.  Kept at 3.
     warp_iterations: int = 3
+    # Newton steps after them where the warp stretches the skin (FaceTracker._newton_inverse):
+    # the fixed point converges at the rate |∇D| and not at all beyond 2× stretch.
+    warp_newton_iterations: int = 4
+    warp_newton_stretch: float = 1.2    # ... taken where det(I + ∇D) exceeds this (no fold near)
     sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
     warp_step: int = 2                  # grid spacing (px) of the synthesis warp's fixed point
     model_sigma_px: float = 0.25        # floor of the vertex measurement s.d. (model error), px
@@ -929,9 +933,10 @@ class FaceTracker:
         """The placement frame warped by the non-rigid ``disp_px`` then the rigid ``pose``.
 
         Output pixel ``q`` shows the placement pixel ``p`` with ``pose(p + d(p)) = q``: the
-        similarity is inverted exactly, ``p + d(p) = pose⁻¹(q)`` by fixed-point iteration (on a
-        grid of ``warp_step`` px, the smooth displacement interpolated between its nodes), then
-        the placement frame is resampled bicubically (§7.1).
+        similarity is inverted exactly, ``p + d(p) = pose⁻¹(q)`` by fixed-point iteration and,
+        where the skin stretches, Newton steps (:meth:`_newton_inverse`; on a grid of
+        ``warp_step`` px, the smooth displacement interpolated between its nodes), then the
+        placement frame is resampled bicubically (§7.1).
         """
         import cv2
         x0, y0, x1, y1 = self.canvas_box
@@ -961,6 +966,9 @@ class FaceTracker:
             d = cv2.remap(D, px - np.float32(x0), py - np.float32(y0), cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             px, py = qx - d[..., 0], qy - d[..., 1]
+        if self.o.warp_newton_iterations > 0:
+            px, py = self._newton_inverse(D, qx, qy, px, py)
+            d = np.stack([qx - px, qy - py], -1)
         if gs > 1:     # node i sits on pixel gs·i: dst(u, v) = src(u / gs, v / gs)
             d = cv2.warpAffine(d, np.array([[1.0 / gs, 0, 0], [0, 1.0 / gs, 0]]), (w, h),
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
@@ -972,6 +980,61 @@ class FaceTracker:
         box = cv2.remap(self.ref, px, py, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT101)
         out[by0:by1, bx0:bx1] = np.clip(box, 0.0, 1.0, out=box)   # bicubic overshoot stays valid
         return out
+
+    def _newton_inverse(self, D, qx, qy, px, py):
+        """Newton steps on ``p + D(p) = q`` from the fixed point ``(px, py)`` on the grid nodes where
+        the warp stretches the skin (``det(I + ∇D) > warp_newton_stretch`` at the fixed point),
+        kept where they leave a smaller residual.
+
+        The fixed point ``p ← q − D(p)`` converges at the rate ``|∇D|``: slowly where the skin
+        stretches towards 2×, not at all beyond (the skin above a lid under a lifted brow); there
+        the synthesised frame showed the wrong skin, and the flow from it a motion that is not
+        there.  Newton's method on ``I + ∇D`` converges where the map is locally invertible; where
+        it compresses (squeezed lids, brows pulled together) it may fold, and several ``p`` solve
+        the equation, so there the fixed point is kept.  The steps run only on the nodes the
+        stretch selects, with ``∇D`` by central differences there.
+        (The round trip's renderer solves the same equation everywhere, to 8 steps:
+        :func:`solver.roundtrip.invert_displacement`.)  Steps are capped at 3 px.
+        """
+        import cv2
+        x0, y0 = np.float32(self.canvas_box[0]), np.float32(self.canvas_box[1])
+        Dx, Dy = D[..., 0], D[..., 1]
+        gx, gy = np.gradient(Dx), np.gradient(Dy)                   # (∂/∂row, ∂/∂column) each
+        stretch_image = (1.0 + gx[1]) * (1.0 + gy[0]) - gx[0] * gy[1]
+        stretch = cv2.remap(stretch_image, px - x0, py - y0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=1.0)
+        sel = np.flatnonzero(stretch > self.o.warp_newton_stretch)
+        if not len(sel):
+            return px, py
+        q_x, q_y = qx.ravel()[sel][None], qy.ravel()[sel][None]
+        f_x, f_y = px.ravel()[sel][None], py.ravel()[sel][None]
+
+        def at(ax, ay):
+            d_ = cv2.remap(D, ax - x0, ay - y0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            return d_[..., 0], d_[..., 1]
+
+        def residual(ax, ay):
+            ux, uy = at(ax, ay)
+            return ax + ux - q_x, ay + uy - q_y
+
+        one = np.float32(1.0)
+        nx, ny = f_x, f_y
+        for _ in range(self.o.warp_newton_iterations):
+            rx, ry = residual(nx, ny)
+            (xpx, xpy), (xmx, xmy) = at(nx + one, ny), at(nx - one, ny)      # ∂D/∂x
+            (ypx, ypy), (ymx, ymy) = at(nx, ny + one), at(nx, ny - one)      # ∂D/∂y
+            a, b = one + 0.5 * (xpx - xmx), 0.5 * (ypx - ymx)                 # I + ∇D = [[a, b], [c, e]]
+            c, e = 0.5 * (xpy - xmy), one + 0.5 * (ypy - ymy)
+            det = a * e - b * c
+            det = np.where(np.abs(det) < 1e-3, np.copysign(np.float32(1e-3), det), det)
+            sx, sy = (e * rx - b * ry) / det, (a * ry - c * rx) / det
+            k = np.minimum(one, np.float32(3.0) / np.maximum(np.hypot(sx, sy), np.float32(1e-12)))
+            nx, ny = nx - sx * k, ny - sy * k
+        better = np.hypot(*residual(nx, ny)) < np.hypot(*residual(f_x, f_y))
+        px, py = px.copy(), py.copy()
+        px.ravel()[sel] = np.where(better, nx, f_x)[0]
+        py.ravel()[sel] = np.where(better, ny, f_y)[0]
+        return px, py
 
     def _predicted_pose(self):
         """The first pass's head pose: the last one advanced by its last change (constant velocity)."""
