@@ -93,6 +93,42 @@ def test_residual_motion_is_the_posterior_mean_of_the_muscles_response_and_the_m
     assert np.abs(tr.residual_motion(a)).max() < 1e-12
 
 
+def test_synthesis_warp_takes_newton_steps_where_the_skin_stretches(scene):
+    """p + D(p) = q: where D stretches the skin 3× the fixed point p ← q − D(p) cannot converge
+    and Newton's steps must; where D compresses (and might fold) the fixed point is kept."""
+    import cv2
+
+    model, physics, placement, ref = scene
+    tr = FaceTracker(model, physics, placement, ref, 30.0)
+    x0, y0, x1, y1 = tr.canvas_box
+    yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+    h = y1 - y0
+    band_stretch, band_squeeze = y0 + 0.3 * h, y0 + 0.7 * h
+    # Upward lift rising by 12 px over a few pixels (slope 2: stretch 3) and a squeeze (slope −0.6).
+    Dy = 12.0 / (1.0 + np.exp(-(yy - band_stretch) / 1.5)) - 6.0 * np.tanh((yy - band_squeeze) / 10.0)
+    D = np.stack([np.zeros_like(Dy), Dy.astype(np.float32)], -1)
+    qy, qx = np.mgrid[y0 + 10:y1 - 10:2, x0 + 10:x1 - 10:2].astype(np.float32)
+    px, py = qx.copy(), qy.copy()
+    for _ in range(tr.o.warp_iterations):
+        d = cv2.remap(D, px - np.float32(x0), py - np.float32(y0), cv2.INTER_LINEAR)
+        px, py = qx - d[..., 0], qy - d[..., 1]
+
+    def residual(ax, ay):
+        d = cv2.remap(D, ax - np.float32(x0), ay - np.float32(y0), cv2.INTER_LINEAR)
+        return np.hypot(ax + d[..., 0] - qx, ay + d[..., 1] - qy)
+
+    nx, ny = tr._newton_inverse(D, qx, qy, px, py)
+    gy = np.gradient(Dy, axis=0)
+    stretch_at = cv2.remap((1.0 + gy).astype(np.float32), px - np.float32(x0), py - np.float32(y0),
+                           cv2.INTER_LINEAR)
+    stretched = stretch_at > 2.0
+    squeezed = stretch_at < 1.0
+    assert stretched.sum() > 50 and squeezed.sum() > 50
+    assert np.median(residual(px, py)[stretched]) > 0.5             # the fixed point fails there
+    assert np.percentile(residual(nx, ny)[stretched], 95) < 0.05    # Newton's steps do not
+    assert np.array_equal(nx[squeezed], px[squeezed]) and np.array_equal(ny[squeezed], py[squeezed])
+
+
 def test_recovers_a_synthetic_head_similarity(scene):
     model, physics, placement, ref = scene
     tr = FaceTracker(model, physics, placement, ref, 30.0)
