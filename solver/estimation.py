@@ -756,9 +756,17 @@ class TrackerOptions:
     # no goal met or lost, about 4 % more time a frame; 4: 0.60 / 0.34 / 0.38 / 0.21.  Kept at 3.
     warp_iterations: int = 3
     # Newton steps after them where the warp stretches the skin (FaceTracker._newton_inverse):
-    # the fixed point converges at the rate |∇D| and not at all beyond 2× stretch.
+    # the fixed point converges at the rate |∇D| and not at all beyond 2× stretch.  Measured
+    # (`accurate`, the round trip's perturbed clips, landmark / vertex RMS px): raise_brow 0.38 /
+    # 0.35 → 0.33 / 0.27, anger 0.30 → 0.31, the combination 0.32 → 0.33 (two more noise/head-motion
+    # seeds: raise_brow 0.38 / 0.36 → 0.31 / 0.27 and 0.36 / 0.35 → 0.33 / 0.27, the combination
+    # 0.33 → 0.35 and 0.35 → 0.36); same model, raise_brow 0.21 → 0.07 and surprise 0.19 → 0.08.
+    # Newton everywhere instead, or wherever the fixed point's residual exceeds 0.05 or 0.2 px:
+    # raise_brow 0.32 / 0.26 but anger 0.33 and the combination 0.35 (over both their goals): in
+    # the compressed skin at the inner brows the steps find other solutions of a map that nearly
+    # folds.  Stretch above 1.0: anger 0.32, the combination 0.35; above 1.5: raise_brow 0.34 / 0.29.
     warp_newton_iterations: int = 4
-    warp_newton_stretch: float = 1.2    # ... taken where det(I + ∇D) exceeds this (no fold near)
+    warp_newton_stretch: float = 1.2    # ... taken where det(I + ∇D) exceeds this
     sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
     warp_step: int = 2                  # grid spacing (px) of the synthesis warp's fixed point
     model_sigma_px: float = 0.25        # floor of the vertex measurement s.d. (model error), px
