@@ -970,11 +970,15 @@ class FaceTracker:
                                   by0 + gs * np.arange(-(-h // gs) + extra, dtype=np.float64)[:, None])
         px, py = qx, qy
         d = np.zeros(qx.shape + (2,), np.float32)
+        d_prev = d
         for _ in range(self.o.warp_iterations):                 # solve p + D(p) = q
+            d_prev = d
             d = cv2.remap(D, px - np.float32(x0), py - np.float32(y0), cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             px, py = qx - d[..., 0], qy - d[..., 1]
-        if self.o.warp_newton_iterations > 0:
+        # (A fixed point whose last step moved no node by 0.02 px has converged: nothing for
+        # Newton's steps to improve.)
+        if self.o.warp_newton_iterations > 0 and float(np.abs(d - d_prev).max()) > 0.02:
             px, py = self._newton_inverse(D, qx, qy, px, py)
             d = np.stack([qx - px, qy - py], -1)
         if gs > 1:     # node i sits on pixel gs·i: dst(u, v) = src(u / gs, v / gs)
@@ -1000,39 +1004,40 @@ class FaceTracker:
         there.  Newton's method on ``I + ∇D`` converges where the map is locally invertible; where
         it compresses (squeezed lids, brows pulled together) it may fold, and several ``p`` solve
         the equation, so there the fixed point is kept.  The steps run only on the nodes the
-        stretch selects, with ``∇D`` by central differences there.
+        stretch selects, with ``∇D`` from central differences of ``D``.
         (The round trip's renderer solves the same equation everywhere, to 8 steps:
         :func:`solver.roundtrip.invert_displacement`.)  Steps are capped at 3 px.
         """
         import cv2
         x0, y0 = np.float32(self.canvas_box[0]), np.float32(self.canvas_box[1])
-        Dx, Dy = D[..., 0], D[..., 1]
-        gx, gy = np.gradient(Dx), np.gradient(Dy)                   # (∂/∂row, ∂/∂column) each
-        stretch_image = (1.0 + gx[1]) * (1.0 + gy[0]) - gx[0] * gy[1]
-        stretch = cv2.remap(stretch_image, px - x0, py - y0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=1.0)
+        half = np.array([[-0.5, 0.0, 0.5]], np.float32)             # central differences
+        Jx, Jy = cv2.filter2D(D, -1, half), cv2.filter2D(D, -1, half.T)   # ∂D/∂x, ∂D/∂y
+
+        def at(img, ax, ay):
+            return cv2.remap(img, ax - x0, ay - y0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=0)
+
+        gx, gy = at(Jx, px, py), at(Jy, px, py)
+        stretch = (1.0 + gx[..., 0]) * (1.0 + gy[..., 1]) - gy[..., 0] * gx[..., 1]
         sel = np.flatnonzero(stretch > self.o.warp_newton_stretch)
         if not len(sel):
             return px, py
+        gx, gy = gx.reshape(-1, 2)[sel][None], gy.reshape(-1, 2)[sel][None]
         q_x, q_y = qx.ravel()[sel][None], qy.ravel()[sel][None]
         f_x, f_y = px.ravel()[sel][None], py.ravel()[sel][None]
 
-        def at(ax, ay):
-            d_ = cv2.remap(D, ax - x0, ay - y0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            return d_[..., 0], d_[..., 1]
-
         def residual(ax, ay):
-            ux, uy = at(ax, ay)
-            return ax + ux - q_x, ay + uy - q_y
+            d_ = at(D, ax, ay)
+            return ax + d_[..., 0] - q_x, ay + d_[..., 1] - q_y
 
         one = np.float32(1.0)
         nx, ny = f_x, f_y
-        for _ in range(self.o.warp_newton_iterations):
+        for i in range(self.o.warp_newton_iterations):
             rx, ry = residual(nx, ny)
-            (xpx, xpy), (xmx, xmy) = at(nx + one, ny), at(nx - one, ny)      # ∂D/∂x
-            (ypx, ypy), (ymx, ymy) = at(nx, ny + one), at(nx, ny - one)      # ∂D/∂y
-            a, b = one + 0.5 * (xpx - xmx), 0.5 * (ypx - ymx)                 # I + ∇D = [[a, b], [c, e]]
-            c, e = 0.5 * (xpy - xmy), one + 0.5 * (ypy - ymy)
+            if i:
+                gx, gy = at(Jx, nx, ny), at(Jy, nx, ny)
+            a, b = one + gx[..., 0], gy[..., 0]                        # I + ∇D = [[a, b], [c, e]]
+            c, e = gx[..., 1], one + gy[..., 1]
             det = a * e - b * c
             det = np.where(np.abs(det) < 1e-3, np.copysign(np.float32(1e-3), det), det)
             sx, sy = (e * rx - b * ry) / det, (a * ry - c * rx) / det
