@@ -1011,18 +1011,19 @@ class FaceTracker:
         import cv2
         x0, y0 = np.float32(self.canvas_box[0]), np.float32(self.canvas_box[1])
         half = np.array([[-0.5, 0.0, 0.5]], np.float32)             # central differences
-        Jx, Jy = cv2.filter2D(D, -1, half), cv2.filter2D(D, -1, half.T)   # ∂D/∂x, ∂D/∂y
+        # ∇D as one 4-channel image [∂Dx/∂x, ∂Dy/∂x, ∂Dx/∂y, ∂Dy/∂y]: one remap samples all of it.
+        J = cv2.merge([cv2.filter2D(D, -1, half), cv2.filter2D(D, -1, half.T)])
 
         def at(img, ax, ay):
             return cv2.remap(img, ax - x0, ay - y0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                              borderValue=0)
 
-        gx, gy = at(Jx, px, py), at(Jy, px, py)
-        stretch = (1.0 + gx[..., 0]) * (1.0 + gy[..., 1]) - gy[..., 0] * gx[..., 1]
+        g = at(J, px, py)
+        stretch = (1.0 + g[..., 0]) * (1.0 + g[..., 3]) - g[..., 2] * g[..., 1]
         sel = np.flatnonzero(stretch > self.o.warp_newton_stretch)
         if not len(sel):
             return px, py
-        gx, gy = gx.reshape(-1, 2)[sel][None], gy.reshape(-1, 2)[sel][None]
+        g = g.reshape(-1, 4)[sel][None]
         q_x, q_y = qx.ravel()[sel][None], qy.ravel()[sel][None]
         f_x, f_y = px.ravel()[sel][None], py.ravel()[sel][None]
 
@@ -1035,9 +1036,9 @@ class FaceTracker:
         for i in range(self.o.warp_newton_iterations):
             rx, ry = residual(nx, ny)
             if i:
-                gx, gy = at(Jx, nx, ny), at(Jy, nx, ny)
-            a, b = one + gx[..., 0], gy[..., 0]                        # I + ∇D = [[a, b], [c, e]]
-            c, e = gx[..., 1], one + gy[..., 1]
+                g = at(J, nx, ny)
+            a, b = one + g[..., 0], g[..., 2]                          # I + ∇D = [[a, b], [c, e]]
+            c, e = g[..., 1], one + g[..., 3]
             det = a * e - b * c
             det = np.where(np.abs(det) < 1e-3, np.copysign(np.float32(1e-3), det), det)
             sx, sy = (e * rx - b * ry) / det, (a * ry - c * rx) / det
