@@ -765,6 +765,8 @@ class TrackerOptions:
     # raise_brow 0.32 / 0.26 but anger 0.33 and the combination 0.35 (over both their goals): in
     # the compressed skin at the inner brows the steps find other solutions of a map that nearly
     # folds.  Stretch above 1.0: anger 0.32, the combination 0.35; above 1.5: raise_brow 0.34 / 0.29.
+    # `fast`: raise_brow's vertices 0.35 → 0.32, anger 0.68 → 0.59, the combination 0.40 → 0.37.
+    # About 0.3 ms a synthesis on the round trip's face when it runs.
     warp_newton_iterations: int = 4
     warp_newton_stretch: float = 1.2    # ... taken where det(I + ∇D) exceeds this
     sample_step: int = 2                # 𝓜 samples the flow every 2nd pixel in x and y
