@@ -1025,9 +1025,15 @@ class FaceTracker:
         sel = np.flatnonzero(stretch > self.o.warp_newton_stretch)
         if not len(sel):
             return px, py
-        g = g.reshape(-1, 4)[sel][None]
-        q_x, q_y = qx.ravel()[sel][None], qy.ravel()[sel][None]
-        f_x, f_y = px.ravel()[sel][None], py.ravel()[sel][None]
+        # The selected nodes as rows of at most 4096 (cv2.remap's maps are limited to 32767
+        # columns), the last row padded with repeats.
+        n = len(sel)
+        width = min(n, 4096)
+        idx = np.concatenate([sel, np.full(-n % width, sel[-1])])
+        shape = (len(idx) // width, width)
+        g = g.reshape(-1, 4)[idx].reshape(shape + (4,))
+        q_x, q_y = qx.ravel()[idx].reshape(shape), qy.ravel()[idx].reshape(shape)
+        f_x, f_y = px.ravel()[idx].reshape(shape), py.ravel()[idx].reshape(shape)
 
         def residual(ax, ay):
             d_ = at(D, ax, ay)
@@ -1048,8 +1054,8 @@ class FaceTracker:
             nx, ny = nx - sx * k, ny - sy * k
         better = np.hypot(*residual(nx, ny)) < np.hypot(*residual(f_x, f_y))
         px, py = px.copy(), py.copy()
-        px.ravel()[sel] = np.where(better, nx, f_x)[0]
-        py.ravel()[sel] = np.where(better, ny, f_y)[0]
+        px.ravel()[sel] = np.where(better, nx, f_x).ravel()[:n]
+        py.ravel()[sel] = np.where(better, ny, f_y).ravel()[:n]
         return px, py
 
     def _predicted_pose(self):

@@ -127,6 +127,20 @@ def test_synthesis_warp_takes_newton_steps_where_the_skin_stretches(scene):
     assert np.median(residual(px, py)[stretched]) > 0.5             # the fixed point fails there
     assert np.percentile(residual(nx, ny)[stretched], 95) < 0.05    # Newton's steps do not
     assert np.array_equal(nx[squeezed], px[squeezed]) and np.array_equal(ny[squeezed], py[squeezed])
+    # Ripples stretching the skin by up to 1.5× all over, on a fine grid: more selected nodes than
+    # one row of cv2.remap's maps may hold (32767).
+    Dy = 1.5 * np.sin(2 * np.pi * yy / 20.0)
+    D = np.stack([np.zeros_like(Dy), Dy], -1).astype(np.float32)
+    qy, qx = np.mgrid[y0 + 10:y1 - 10:0.75, x0 + 10:x1 - 10:0.75].astype(np.float32)
+    px, py = qx.copy(), qy.copy()
+    d = cv2.remap(D, px - np.float32(x0), py - np.float32(y0), cv2.INTER_LINEAR)
+    px, py = qx - d[..., 0], qy - d[..., 1]                      # one fixed-point step
+    stretch_at = 1.0 + cv2.remap(np.gradient(Dy, axis=0).astype(np.float32), px - np.float32(x0),
+                                 py - np.float32(y0), cv2.INTER_LINEAR)
+    selected = stretch_at > tr.o.warp_newton_stretch + 0.05
+    nx, ny = tr._newton_inverse(D, qx, qy, px, py)
+    assert selected.sum() > 32767
+    assert np.percentile(residual(nx, ny)[selected], 95) < 0.05 < np.median(residual(px, py)[selected])
 
 
 def test_recovers_a_synthetic_head_similarity(scene):
