@@ -884,7 +884,9 @@ class FaceTracker:
         self._last_gray = None
         self._pose_step = None            # last frame-to-frame pose change (tx, ty, log s, roll)
         self._last_ok_pose = None
-        self._residual_px = None
+        # (v, 2) mm at meas_idx: what the last frame's displacements add to U a
+        # (residual_motion; None: nothing, the frame was not used or the option is off)
+        self.residual_mm = None
 
     @property
     def clipped_count(self) -> int:
@@ -1184,7 +1186,7 @@ class FaceTracker:
         self._last_gray = g
         self.frames += 1
         self.last_measurement = None          # (set by _measure; stays None while searching)
-        self._residual_px = None              # (set after a used frame's control, residual_motion)
+        self.residual_mm = None               # (set after a used frame's control, residual_motion)
         k = self.rm.k
         m = self.mapping
         est = self.est
@@ -1252,14 +1254,8 @@ class FaceTracker:
         est.advance_model()
         self._prev_disp_px = self._disp_px(est.x[:k])
         if success and self.o.residual_motion and self.last_measurement is not None:
-            self._residual_px = self.residual_motion(est.a)
+            self.residual_mm = self.residual_motion(est.a) @ self.L_inv.T
         return self._result(est.a, innovation, confidence, success)
-
-    @property
-    def residual_mm(self) -> np.ndarray | None:
-        """(v, 2) mm at :attr:`meas_idx`: what the last frame's displacements add to ``U a``
-        (:meth:`residual_motion`; ``None``: nothing, the frame was not used or the option is off)."""
-        return None if self._residual_px is None else self._residual_px @ self.L_inv.T
 
     def _measurement_state(self, restore=None):
         """The last measurement as :meth:`residual_motion` reads it (get, or set from ``restore``)."""
@@ -1362,7 +1358,7 @@ class FaceTracker:
         # The landmarks are the synthesised face's (U a): the .blend's shape keys must put them
         # where the CSV says (issue 6); the displacements add the observed residual.
         lm = self.mapping.vertex_px[self.lm_idx] + disp[self.lm_idx, :2] @ self.L.T
-        if self._residual_px is not None:
+        if self.residual_mm is not None:
             disp[self.meas_idx, :2] += self.residual_mm
         return FrameResult(actuations=np.array(a, dtype=np.float64),
                            modal=self.rm.to_modes @ self.est.x[:self.rm.k],
