@@ -1280,7 +1280,7 @@ class FaceTracker:
         itself in a video), so the report stays ``U a``; as large as the mismatch otherwise.
         """
         mi = self.meas_idx
-        disp = (self.rm.U @ a).reshape(-1, 3)[mi, :2] @ self.L.T
+        disp = (self.U_xy @ a).reshape(-1, 2)[mi] @ self.L.T
         r = self.last_measurement - disp
         a_, b_, c_ = self._last_info_px
         w = np.ones(len(mi)) if self._last_robust is None else np.maximum(self._last_robust, 1e-6)
