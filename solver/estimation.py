@@ -780,6 +780,14 @@ class TrackerOptions:
     # (:meth:`FaceTracker.residual_motion`).  False: exactly U a, what the shape keys show.
     # (The landmarks are always U a's, as the .blend shows them.)
     residual_motion: bool = True
+    # The prior variance σu² of that share: "region" — the residual's own mean square in each
+    # region window, spread to the vertices as §5.3's coarse level spreads the region motions;
+    # "frame" — one mean square over the whole frame.  The generic face's mismatch is local (a
+    # moved insertion, a stiffer region), so a frame-wide σu² took too little where the face
+    # differs and too much where it does not.  Measured on the round trip (accurate, vertices px,
+    # perturbed), frame → region: disgust 0.28 → 0.25, raise_brow 0.27 → 0.24, smile 0.24 → 0.23;
+    # same model 0.09 → 0.10.
+    residual_variance: str = "region"
     iterations: int = 2                 # at most this many analysis-by-synthesis passes per frame
     iteration_tol_px: float = 0.1       # ... stopping when a pass moves the estimate less (RMS px)
     # The head pose the first pass starts from: the last pose advanced by its last frame-to-frame
@@ -847,6 +855,14 @@ class FaceTracker:
         center = m.vertex_px[np.flatnonzero(fixed)].mean(0)
         self.pose0 = Pose(center=(float(center[0]), float(center[1])))
         self.meas_idx = np.flatnonzero(~fixed & (m.support >= opts.min_support))
+        if opts.residual_variance not in ("region", "frame"):
+            raise EstimationError("residual_variance must be 'region' or 'frame', got "
+                                  f"{opts.residual_variance!r}")
+        # σu² per region window → vertices (residual_motion): (regions × v) sums, (v × regions) spread.
+        v_region = np.asarray(model.vertex_region, dtype=np.int64)[self.meas_idx]
+        self._region_sum = sp.csr_matrix((np.ones(len(v_region)), (v_region, np.arange(len(v_region)))),
+                                         shape=(m.coarse_weights.shape[1], len(v_region)))
+        self._region_spread = np.ascontiguousarray(m.coarse_weights[self.meas_idx])
         rows = np.empty(2 * len(self.meas_idx), np.int64)
         rows[0::2], rows[1::2] = 3 * self.meas_idx, 3 * self.meas_idx + 1
         self.Cq = np.ascontiguousarray(self.rm.Phi[rows])
@@ -1276,23 +1292,30 @@ class FaceTracker:
         measurement ``y`` with its covariance ``Λm`` (the flow's, mapped by 𝓜, with the model
         floor; divided by the robust correction's weight), the posterior mean is
         ``U a + σu² (σu² I + Λm)⁻¹ r``.  ``σu²`` is the frame's own mean squared residual per
-        component (robust-weighted): small where the muscles explain the motion (the generic face
-        itself in a video), so the report stays ``U a``; as large as the mismatch otherwise.
+        component (robust-weighted) in the region windows around the vertex, weighted as §5.3's
+        coarse level spreads the region motions (``residual_variance``): small where the muscles
+        explain the motion (the generic face itself in a video), so the report stays ``U a``; as
+        large as the local mismatch otherwise.
         """
         mi = self.meas_idx
         disp = (self.U_xy @ a).reshape(-1, 2)[mi] @ self.L.T
         r = self.last_measurement - disp
         a_, b_, c_ = self._last_info_px
         w = np.ones(len(mi)) if self._last_robust is None else np.maximum(self._last_robust, 1e-6)
-        su2 = float((w * (r * r).sum(1)).sum() / max(2.0 * w.sum(), 1e-300))
-        if su2 <= 0.0:
+        wr2 = w * (r * r).sum(1)
+        if self.o.residual_variance == "frame":
+            su2 = np.full(len(mi), wr2.sum() / max(2.0 * w.sum(), 1e-300))
+        else:
+            C, R = self._region_spread, self._region_sum
+            su2 = (C @ (R @ wr2)) / np.maximum(2.0 * (C @ (R @ w)), 1e-300)
+        if not (su2 > 0.0).any():
             return np.zeros_like(r)
         # Λm = (Λm⁻¹)⁻¹ / w, then G = σu² (σu² I + Λm)⁻¹ applied to r (closed-form 2×2).
         det = np.maximum(a_ * c_ - b_ * b_, 1e-24)
         la, lb, lc = c_ / det / w + su2, -b_ / det / w, a_ / det / w + su2
         det = la * lc - lb * lb
         rx, ry = r[:, 0], r[:, 1]
-        return su2 * np.stack([(lc * rx - lb * ry) / det, (la * ry - lb * rx) / det], 1)
+        return su2[:, None] * np.stack([(lc * rx - lb * ry) / det, (la * ry - lb * rx) / det], 1)
 
     def _analyse_frame(self, g, base_pose, base_disp, x_prior, P_prior, flow, cov) -> dict:
         """The passes of one frame from the prior, starting at ``base_pose``/``base_disp``, and the

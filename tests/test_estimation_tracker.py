@@ -59,17 +59,21 @@ def test_contract_shapes_and_neutral_frame(scene):
         FaceTracker(model, physics, placement, ref, 0.0)
 
 
-def test_residual_motion_is_the_posterior_mean_of_the_muscles_response_and_the_measurement(scene):
-    """§5.3's fine level: U a as a prior of variance σu² (the frame's own mean squared residual)
-    and the measurement with its covariance Λm give U a + σu² (σu² I + Λm)⁻¹ (y − U a)."""
+@pytest.mark.parametrize("variance", ["region", "frame"])
+def test_residual_motion_is_the_posterior_mean_of_the_muscles_response_and_the_measurement(scene, variance):
+    """§5.3's fine level: U a as a prior of variance σu² (the residual's mean square in the region
+    windows, spread as the coarse level spreads region motions, or over the frame) and the
+    measurement with its covariance Λm give U a + σu² (σu² I + Λm)⁻¹ (y − U a)."""
     model, physics, placement, ref = scene
-    tr = FaceTracker(model, physics, placement, ref, 30.0)
+    tr = FaceTracker(model, physics, placement, ref, 30.0, residual_variance=variance)
     rng = np.random.default_rng(7)
     v = len(tr.meas_idx)
     a = np.zeros(36)
     a[3] = 0.4
     Ua_px = (physics.U @ a).reshape(-1, 3)[tr.meas_idx, :2] @ tr.L.T
-    r = rng.normal(0.0, 0.3, (v, 2))
+    # One side of the face far from what the muscles explain, the other close to it.
+    far = tr.mapping.vertex_px[tr.meas_idx, 0] > np.median(tr.mapping.vertex_px[tr.meas_idx, 0])
+    r = rng.normal(0.0, 0.3, (v, 2)) * np.where(far, 1.0, 0.2)[:, None]
     # A random positive-definite information per vertex; vertex 0 measured almost perfectly,
     # vertex 1 hardly at all, vertex 2 an outlier the robust correction down-weighted to nothing.
     A = rng.normal(size=(v, 2, 2))
@@ -82,9 +86,17 @@ def test_residual_motion_is_the_posterior_mean_of_the_muscles_response_and_the_m
     tr._last_robust = robust
     got = tr.residual_motion(a)
     w = np.maximum(robust, 1e-6)
-    su2 = (w * (r ** 2).sum(1)).sum() / (2 * w.sum())
+    if variance == "region":
+        region = np.asarray(model.vertex_region)[tr.meas_idx]
+        spread = tr.mapping.coarse_weights[tr.meas_idx]
+        sums = np.bincount(region, w * (r ** 2).sum(1), minlength=spread.shape[1])
+        weights = np.bincount(region, w, minlength=spread.shape[1])
+        su2 = (spread @ sums) / (2 * (spread @ weights))
+        assert su2[far].mean() > 5 * su2[~far].mean()    # a local variance, not one number
+    else:
+        su2 = np.full(v, (w * (r ** 2).sum(1)).sum() / (2 * w.sum()))
     Lm = np.linalg.inv(info) / w[:, None, None]
-    want = np.einsum("vij,vj->vi", su2 * np.linalg.inv(su2 * np.eye(2) + Lm), r)
+    want = np.einsum("v,vij,vj->vi", su2, np.linalg.inv(su2[:, None, None] * np.eye(2) + Lm), r)
     assert np.allclose(got, want, rtol=1e-6, atol=1e-9)
     assert np.allclose(got[0], r[0], atol=1e-6)          # a perfect measurement is taken whole
     assert np.abs(got[1:3]).max() < 1e-6                 # an unmeasured or rejected one not at all
