@@ -71,6 +71,12 @@ def _fmt_bounds(bounds) -> str:
     return "none" if bounds is None else f"[{bounds[0]:g}, {bounds[1]:g}]".replace("-", "−")
 
 
+def _against(value: float, goal: float) -> str:
+    """``value (goal)`` to two decimals, or three where two would show them equal."""
+    digits = 3 if f"{value:.2f}" == f"{goal:.2f}" else 2
+    return f"{value:.{digits}f} ({goal:.{digits}f})"
+
+
 def _fmt_groups(d: dict) -> str:
     return " ".join(f"{g}:{v:.2f}" for g, v in sorted(d.items())) or "–"
 
@@ -200,9 +206,9 @@ def main(argv=None) -> int:
         o = s["ok"]
         lr = f"{s['lr_ratio']:.2f} {y(o['lr'])}" if s["case"] == "smile_left" else "–"
         lines.append(
-            f"| {s['case']} | {s['kind']} | {s['lm_rms']:.2f} ({s['lm_goal']:.2f}) {y(o['lm'])} | "
+            f"| {s['case']} | {s['kind']} | {_against(s['lm_rms'], s['lm_goal'])} {y(o['lm'])} | "
             f"{s['lm_observed_rms']:.2f} | {s['lm_modal_rms']:.2f} | "
-            f"{s['v_rms']:.2f} ({s['v_goal']:.2f}) {y(o['v'])} | {s['v_muscles_rms']:.2f} | {s['v_modal_rms']:.2f} | "
+            f"{_against(s['v_rms'], s['v_goal'])} {y(o['v'])} | {s['v_muscles_rms']:.2f} | {s['v_modal_rms']:.2f} | "
             f"{s['v_measured_rms']:.2f} / {s['v_span_rms']:.2f} / {s['v_span_bounded_rms']:.2f} | "
             f"{s['pose_t']:.2f} / {s['pose_r']:.2f} / {s['pose_s']:.2f} {y(o['pose'])} | "
             f"{_fmt_groups(s['r'])} {y(o['r'])} | {_fmt_groups(s['leak'])} {y(o['leak'])} | "
