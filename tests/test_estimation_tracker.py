@@ -103,6 +103,8 @@ def test_residual_motion_is_the_posterior_mean_of_the_muscles_response_and_the_m
     # Where the muscles explain the measurement exactly, nothing is added.
     tr.last_measurement = Ua_px.copy()
     assert np.abs(tr.residual_motion(a)).max() < 1e-12
+    with pytest.raises(EstimationError, match="residual_variance"):
+        FaceTracker(model, physics, placement, ref, 30.0, residual_variance="vertex")
 
 
 def test_synthesis_warp_takes_newton_steps_where_the_skin_stretches(scene):
