@@ -788,6 +788,14 @@ class TrackerOptions:
     # perturbed), frame → region: disgust 0.28 → 0.25, raise_brow 0.27 → 0.24, smile 0.24 → 0.23;
     # same model 0.09 → 0.10.
     residual_variance: str = "region"
+    # One more analysis-by-synthesis pass for that share, after the control: the placement frame
+    # warped by the displacements it would report (U a plus the share) and the flow from it measure
+    # what is still left, so the share is taken of a measurement made around the observed motion,
+    # not around the muscles' response (a windowed flow underestimates a large local residual).
+    # It does not feed the estimate: the actuations, landmarks and pose stay as they are.  One more
+    # synthesis and flow a frame (`accurate` only).  Round trip, accurate, vertices px: disgust
+    # 0.252 → 0.237, anger 0.296 → 0.286, raise_brow 0.241 → 0.226, the smile 0.230 → 0.233.
+    residual_pass: bool = False
     iterations: int = 2                 # at most this many analysis-by-synthesis passes per frame
     iteration_tol_px: float = 0.1       # ... stopping when a pass moves the estimate less (RMS px)
     # The head pose the first pass starts from: the last pose advanced by its last frame-to-frame
@@ -1119,7 +1127,7 @@ class FaceTracker:
         return center, float(score)
 
     # -- one frame ----------------------------------------------------------------------------------
-    def _measure(self, g, base_disp, base_pose, flow=None, cov=None) -> dict:
+    def _measure(self, g, base_disp, base_pose, flow=None, cov=None, fit_pose=True) -> dict:
         """One measurement through 𝓜 around the base transform ``T(p) = pose(p + d(p))``.
 
         Without ``flow``: the placement frame synthesised under ``T`` and the flow from it to
@@ -1157,13 +1165,15 @@ class FaceTracker:
         # Current positions (frame px) of the vertices under the base transform plus residual flow.
         cur = base_pose.apply(m.vertex_px + base_disp) + mm.vertex_flow
         Winfo = mm.vertex_info
-        # Rigid pose from the fixed nodes (they carry no non-rigid motion).
+        # Rigid pose from the fixed nodes (they carry no non-rigid motion), unless it is given.
         fi = self.fixed_idx
-        try:
-            new_pose, _ = fit_similarity(m.vertex_px[fi], cur[fi], center=base_pose.center,
-                                         info=Winfo[fi])
-        except PoseError:
-            new_pose = base_pose
+        new_pose = base_pose
+        if fit_pose:
+            try:
+                new_pose, _ = fit_similarity(m.vertex_px[fi], cur[fi], center=base_pose.center,
+                                             info=Winfo[fi])
+            except PoseError:
+                pass
         # Non-rigid measurement in the placement frame (px) → model frame (mm).
         mi = self.meas_idx
         e_px = new_pose.inverse_apply(cur[mi]) - m.vertex_px[mi]
@@ -1270,8 +1280,20 @@ class FaceTracker:
         est.advance_model()
         self._prev_disp_px = self._disp_px(est.x[:k])
         if success and self.o.residual_motion and self.last_measurement is not None:
+            if self.o.residual_pass and not given:
+                self._measure_around_observed(g, est.a)
             self.residual_mm = self.residual_motion(est.a) @ self.L_inv.T
         return self._result(est.a, innovation, confidence, success)
+
+    def _measure_around_observed(self, g, a):
+        """``residual_pass``: measure the frame again around the displacements it would report
+        (``U a`` plus :meth:`residual_motion`'s share) at the frame's pose, for the share alone
+        (the robust correction's weights are kept: a vertex it rejected stays rejected)."""
+        disp = (self.U_xy @ a).reshape(-1, 2) @ self.L.T
+        disp[self.meas_idx] += self.residual_motion(a)
+        robust = self._last_robust
+        self._measure(g, disp, self.pose, fit_pose=False)
+        self._last_robust = robust
 
     def _measurement_state(self, restore=None):
         """The last measurement as :meth:`residual_motion` reads it (get, or set from ``restore``)."""

@@ -64,8 +64,12 @@ class QualityError(ValueError):
 #: α = 5 went further on anger (0.28 px) but read the laugh with a third less zygomatic and twice
 #: the clipped actuations.  Not in ``fast``: one refinement per pass costs about as much as a
 #: third of the pass, which the 60 frames/s goal has no room for.
+#: ``accurate`` also measures each frame once more for its reported displacements
+#: (``TrackerOptions.residual_pass``; the actuations do not change): disgust's vertices 0.252 →
+#: 0.237 px, anger's 0.296 → 0.286 (three seeds: disgust 0.252 / 0.252 / 0.246 → 0.237 / 0.237 /
+#: 0.232), for one more synthesis and flow a frame.
 QUALITY_PRESETS = {
-    "accurate": {"iterations": 2, "max_face_px": 320.0, "warp_iterations": 6,
+    "accurate": {"iterations": 2, "max_face_px": 320.0, "warp_iterations": 6, "residual_pass": True,
                  "flow_options": {"edge": None, "sigma": (5.0, 7.0), "refine": 10.0},
                  "estimator": {"sparsity_groups": MUSCLE_PARTS, "sparsity_group_share": 0.5}},
     "fast": {"iterations": 1, "max_face_px": 200.0,

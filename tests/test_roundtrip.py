@@ -51,6 +51,30 @@ def test_perturbed_smile_round_trip(tmp_path):
 
 
 @pytest.mark.slow
+def test_residual_pass_brings_the_reported_displacements_closer_and_leaves_the_estimate(tmp_path):
+    """``residual_pass``: a disgust made by a perturbed face is measured once more around the
+    displacements the share reports.  The flow's measurement and the reported displacements come
+    closer to the truth; the actuations, landmarks and pose are exactly those without the pass."""
+    model = generic_face()
+    physics = face_physics(model)
+    ref = astronaut_frame()
+    size = (ref.shape[1], ref.shape[0])
+    placement = fit_face(model, LANDMARKS, size)
+    gm, gph = perturbed_face(1.2, insertion_shift=0.1, stiffness=0.2)
+    clip = make_clip("disgust", ref, gm, fit_face(gm, LANDMARKS, size), gph, 30.0, frames=26, seed=3,
+                     workdir=tmp_path)
+    runs = []
+    for on in (False, True):
+        tracker, out = analyse(clip, model, physics, placement, 30.0, residual_pass=on)
+        runs.append((out, scores(clip, out, tracker)))
+    (out_off, off), (out_on, on) = runs
+    for key in ("actuations", "landmarks_px", "pose"):
+        assert np.array_equal(out_off[key], out_on[key]), key
+    assert on["v_measured_rms"] < off["v_measured_rms"] - 0.005, (off, on)
+    assert on["v_rms"] < off["v_rms"] - 0.005, (off, on)
+
+
+@pytest.mark.slow
 def test_same_model_smile_has_no_crosstalk_into_inactive_groups(tmp_path):
     """With the analysing face itself generating the clip, the only errors are the flow's and the
     codec's: the feed-forward's sparsity prior keeps them out of the groups the smile does not use
