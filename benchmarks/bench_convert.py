@@ -164,7 +164,8 @@ def main(argv=None) -> int:
               f"default) runs one analysis-by-synthesis pass a frame with the face analysed at {fast_px:g} px "
               f"(frames downscaled ×{fast_px / clip_face_px:.2f} in the decoder thread, counted in *decode s*); "
               f"`accurate` two passes at full resolution (this clip's face is {clip_face_px:g} px tall, under "
-              f"its {QUALITY_PRESETS['accurate']['max_face_px']:g} px cap).  "
+              f"its {QUALITY_PRESETS['accurate']['max_face_px']:g} px cap) and one more for the reported "
+              "displacements (`residual_pass`; counted in *flow s*).  "
               "The last column is issue 6's real-footage check (≥ 5× required).",
               "", f"Load average when the runs ended: {os.getloadavg()[0]:.1f} (shared machine)."]
     md = "\n".join(lines)
