@@ -1133,7 +1133,9 @@ class FaceTracker:
         Without ``flow``: the placement frame synthesised under ``T`` and the flow from it to
         ``g`` in the face box (the residual motion).  With ``flow`` (prev → current): ``T`` is
         the previous frame's estimate.  Returns the vertex measurement ``y`` (mm), its
-        information ``W3``, the rigid pose of the fixed nodes and the photometric agreement.
+        information ``W3``, the rigid pose of the fixed nodes (``fit_pose=False``: ``base_pose``
+        itself, as the report pass of ``residual_pass`` keeps the frame's pose) and the
+        photometric agreement.
         """
         from .mapping import map_motion
         from .pose import PoseError, fit_similarity
