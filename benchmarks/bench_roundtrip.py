@@ -263,9 +263,9 @@ def _reference_table(pairs, quality) -> str:
     leak = lambda d: max(d.values(), default=0.0)  # noqa: E731
     for s, r in pairs:
         lines.append(
-            f"| {s['case']} | {s['lm_rms']:.2f} → {r['lm_rms']:.2f} ({r['lm_goal']:.2f}) "
+            f"| {s['case']} | {s['lm_rms']:.2f} → {_against(r['lm_rms'], r['lm_goal'])} "
             f"{y(r['lm_rms'] <= r['lm_goal'])} | "
-            f"{s['v_rms']:.2f} → {r['v_rms']:.2f} ({r['v_goal']:.2f}) {y(r['v_rms'] <= r['v_goal'])} | "
+            f"{s['v_rms']:.2f} → {_against(r['v_rms'], r['v_goal'])} {y(r['v_rms'] <= r['v_goal'])} | "
             f"{s['v_measured_rms']:.2f} → {r['v_measured_rms']:.2f} | "
             f"{leak(s['leak']):.2f} → {leak(r['leak']):.2f} {y(leak(r['leak']) <= 0.15)} | "
             f"{r['ms_ours']:.0f} → {r['ms_ref']:.0f} |")
