@@ -15,18 +15,23 @@ from solver.roundtrip import analyse, astronaut_frame, make_clip, perturbed_face
 from solver.roundtrip import ASTRONAUT_LANDMARKS as LANDMARKS  # noqa: E402
 
 
-@pytest.mark.slow
-def test_perturbed_smile_round_trip(tmp_path):
+@pytest.fixture(scope="module")
+def perturbed():
+    """The generic face on astronaut_frame() and a generator: a finer mesh with moved insertions
+    and other stiffness (physics of its own), fitted to the same landmarks."""
     model = generic_face()
     physics = face_physics(model)
     ref = astronaut_frame()
     size = (ref.shape[1], ref.shape[0])
-    placement = fit_face(model, LANDMARKS, size)
-    # Generator: a finer mesh with moved insertions and other stiffness (physics of its own).
     gm, gph = perturbed_face(1.2, insertion_shift=0.1, stiffness=0.2)
+    return model, physics, ref, fit_face(model, LANDMARKS, size), gm, gph, fit_face(gm, LANDMARKS, size)
+
+
+@pytest.mark.slow
+def test_perturbed_smile_round_trip(perturbed, tmp_path):
+    model, physics, ref, placement, gm, gph, gpl = perturbed
     assert len(gm.vertices) > len(model.vertices)
     assert not np.allclose(gph.U.max(0), physics.U.max(0))
-    gpl = fit_face(gm, LANDMARKS, size)
     clip = make_clip("smile", ref, gm, gpl, gph, 30.0, frames=26, seed=3, workdir=tmp_path)
     tracker, out = analyse(clip, model, physics, placement, 30.0)
     s = scores(clip, out, tracker)
@@ -51,18 +56,12 @@ def test_perturbed_smile_round_trip(tmp_path):
 
 
 @pytest.mark.slow
-def test_residual_pass_brings_the_reported_displacements_closer_and_leaves_the_estimate(tmp_path):
+def test_residual_pass_brings_the_reported_displacements_closer_and_leaves_the_estimate(perturbed, tmp_path):
     """``residual_pass``: a disgust made by a perturbed face is measured once more around the
     displacements the share reports.  The flow's measurement and the reported displacements come
     closer to the truth; the actuations, landmarks and pose are exactly those without the pass."""
-    model = generic_face()
-    physics = face_physics(model)
-    ref = astronaut_frame()
-    size = (ref.shape[1], ref.shape[0])
-    placement = fit_face(model, LANDMARKS, size)
-    gm, gph = perturbed_face(1.2, insertion_shift=0.1, stiffness=0.2)
-    clip = make_clip("disgust", ref, gm, fit_face(gm, LANDMARKS, size), gph, 30.0, frames=26, seed=3,
-                     workdir=tmp_path)
+    model, physics, ref, placement, gm, gph, gpl = perturbed
+    clip = make_clip("disgust", ref, gm, gpl, gph, 30.0, frames=26, seed=3, workdir=tmp_path)
     runs = []
     for on in (False, True):
         tracker, out = analyse(clip, model, physics, placement, 30.0, residual_pass=on)
