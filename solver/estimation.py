@@ -1204,7 +1204,6 @@ class FaceTracker:
         info = a_ + c_
         self.last_measurement_info = info     # (v,) its information (trace, px⁻²), diagnostics
         self._last_info_px = (a_, b_, c_)     # Λm⁻¹ per vertex (placement px⁻²), for residual_motion
-        self._last_robust = None              # IRLS weights of the last correction (None: all 1)
         return {"y": y, "W3": W3, "Mlin": Mlin, "pose": new_pose, "photometric": photometric,
                 "info": info}
 
@@ -1293,9 +1292,7 @@ class FaceTracker:
         (the robust correction's weights are kept: a vertex it rejected stays rejected)."""
         disp = (self.U_xy @ a).reshape(-1, 2) @ self.L.T
         disp[self.meas_idx] += self.residual_motion(a)
-        robust = self._last_robust
         self._measure(g, disp, self.pose, fit_pose=False)
-        self._last_robust = robust
 
     def _measurement_state(self, restore=None):
         """The last measurement as :meth:`residual_motion` reads it (get, or set from ``restore``)."""
@@ -1355,6 +1352,7 @@ class FaceTracker:
         n_pass = 1 if given else max(1, self.o.iterations)
         for it in range(n_pass):
             ms = self._measure(g, base_disp, base_pose, flow, cov)
+            self._last_robust = None       # IRLS weights of this pass's correction (None: all 1)
             est.x, est.P = x_prior.copy(), P_prior.copy()
             y, W3, Mlin, new_pose = ms["y"], ms["W3"], ms["Mlin"], ms["pose"]
             nu, _ = est.correct(self.Cq, y, W3)

@@ -452,9 +452,9 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     # ... and from the reported (observed) displacements: the landmarks are the shape keys' U a,
     # as the .blend shows them; the displacements add the measured motion the muscles do not
     # explain (``TrackerOptions.residual_motion``).
-    obs = out["displacements"][:, :, :2] @ tracker.L.T
+    est_v = out["displacements"][:, :, :2] @ tracker.L.T
     lm_obs = [Pose(*out["pose"][i], center=tracker.pose0.center).apply(
-        tracker.mapping.vertex_px[lm_idx] + obs[i, lm_idx]) for i in range(T)]
+        tracker.mapping.vertex_px[lm_idx] + est_v[i, lm_idx]) for i in range(T)]
     lm_observed_rms = float(np.sqrt(((np.array(lm_obs) - clip.landmarks_px) ** 2).sum(-1).mean()))
     lm_motion = clip.landmarks_px - clip.landmarks_px[0]
     lm_motion_rms = float(np.sqrt((lm_motion ** 2).sum(-1).mean()))
@@ -465,7 +465,6 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     truth_v = np.stack([cv2.remap(clip.field[i], (vpx[:, 0] - x0).astype(np.float32)[None],
                                   (vpx[:, 1] - y0).astype(np.float32)[None], cv2.INTER_LINEAR)[0]
                         for i in range(T)])
-    est_v = obs
     ua = (out["actuations"] @ np.asarray(tracker.rm.U).T).reshape(T, -1, 3)[:, :, :2] @ tracker.L.T
     # Interior vertices: seen by the camera, not on the mesh rim or the mouth seam, where the 2-D
     # image motion itself is ill-defined (silhouette, lips parting).
