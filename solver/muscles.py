@@ -79,6 +79,67 @@ def jaw_rigid_displacement(vertices: np.ndarray, pivot: np.ndarray,
     return rot - r
 
 
+def move_insertion(model, muscle, offset):
+    """``muscle`` (linear) with its insertion moved on the skin by the in-plane ``offset`` (2,) mm:
+    the zone of influence moves with it (its weights re-sampled at ``x − offset``), the insertion
+    vertex becomes the zone vertex nearest the moved point, fixed nodes stay out of the zone.
+    ``None`` when the moved zone holds fewer than 3 vertices (moved off the skin)."""
+    import dataclasses
+    from scipy.interpolate import LinearNDInterpolator
+    V = np.asarray(model.vertices, dtype=np.float64)
+    d = np.asarray(offset, dtype=np.float64)
+    w = np.zeros(len(V))
+    w[np.asarray(muscle.zone_vertices)] = np.asarray(muscle.zone_weights)
+    moved = LinearNDInterpolator(V[:, :2], w, fill_value=0.0)(V[:, :2] - d)
+    moved[np.asarray(model.fixed, bool)] = 0.0
+    zone = np.flatnonzero(moved > 1e-3)
+    if len(zone) < 3:
+        return None
+    target = np.asarray(muscle.insertion, dtype=np.float64) + np.array([d[0], d[1], 0.0])
+    cand = zone[np.argsort(np.linalg.norm(V[zone, :2] - target[:2], axis=1))]
+    iv = int(cand[0])
+    path = np.asarray(muscle.path, dtype=np.float64).copy()
+    path[-1] = V[iv]
+    return dataclasses.replace(muscle, insertion=V[iv].copy(), path=path, zone_vertices=zone,
+                               zone_weights=np.clip(moved[zone], 1e-3, 1.0), insertion_vertex=iv)
+
+
+def muscle_length(muscle) -> float:
+    """Origin-to-insertion distance (mm)."""
+    return float(np.linalg.norm(np.asarray(muscle.insertion) - np.asarray(muscle.origin)))
+
+
+#: Central-difference step of :func:`insertion_derivatives`, as a fraction of each muscle's length.
+INSERTION_STEP = 0.05
+
+
+def insertion_derivatives(model, K: sp.spmatrix, free: np.ndarray, *, step: float = INSERTION_STEP,
+                          foundation: sp.spmatrix | None = None) -> np.ndarray:
+    """(3n, 36, 2) ∂U/∂s: how each linear muscle's static response (unit actuation, as
+    :func:`muscle_responses`) changes when its insertion moves by ``s`` times the muscle's length
+    along x / y on the skin.  Central differences at ±``step``; zero for the sphincters and the jaw
+    (their geometry is the rings' and the mandible's).  K is unchanged by a moved insertion, so
+    all four shifted sets share one factorisation.
+    """
+    import dataclasses
+    solver = StaticSolver(K, free, seam_pairs(model))
+    n3 = K.shape[0]
+    out = np.zeros((n3, N_ACTUATORS, 2))
+    linear = [j for j, m in enumerate(model.muscles) if m.kind == "linear"]
+    for c in range(2):
+        shifted = []
+        for sign in (1.0, -1.0):
+            muscles = list(model.muscles)
+            for j in linear:
+                e = np.zeros(2)
+                e[c] = sign * step * muscle_length(model.muscles[j])
+                muscles[j] = move_insertion(model, model.muscles[j], e) or model.muscles[j]
+            shifted.append(muscle_responses(dataclasses.replace(model, muscles=tuple(muscles)), K, free,
+                                            foundation=foundation, solver=solver).U)
+        out[:, linear, c] = (shifted[0][:, linear] - shifted[1][:, linear]) / (2.0 * step)
+    return out
+
+
 # --- the static solver with lip contact ----------------------------------------------------------
 class StaticSolver:
     """K u = F on the free DOFs (one sparse LU), optionally with unilateral seam contact."""

@@ -363,8 +363,26 @@ def face_physics(model, *, k_modes: int = 80, material: SkinMaterial = DEFAULT_S
     return phys
 
 
+#: Bump when :func:`solver.muscles.insertion_derivatives` changes its numbers.
+INSERTION_CODE_VERSION = "insertion-1"
+_INSERTION_MEMO: dict[str, np.ndarray] = {}
+
+
+def insertion_derivatives(model, physics: FacePhysics, *, step: float = muscles.INSERTION_STEP) -> np.ndarray:
+    """(3n, 36, 2) ∂U/∂s of ``model``'s linear muscles (:func:`solver.muscles.insertion_derivatives`),
+    disk-cached under the physics' key: four more sets of static solves on the same stiffness."""
+    key = content_hash("insertion_derivatives", INSERTION_CODE_VERSION,
+                       physics.cache_key or physics_key(model), float(step))
+    if key not in _INSERTION_MEMO:
+        d = cached("insertion", key, lambda: {"dU": muscles.insertion_derivatives(
+            model, physics.K, physics.free, step=step)})
+        _INSERTION_MEMO[key] = d["dU"]
+    return _INSERTION_MEMO[key]
+
+
 def clear_memory_cache() -> None:
     """Forget in-process results (the disk cache stays)."""
+    _INSERTION_MEMO.clear()
     _MEMO.clear()
 
 

@@ -213,3 +213,44 @@ def test_coarse_level_is_consistent_with_the_fine_fem(phys, face):
     assert np.all(face.vertex_region[c.masters] == np.arange(80))      # node i is region i
     Kff = c.K.toarray()[np.ix_(c.free, c.free)]
     assert np.linalg.eigvalsh(Kff).min() > 0
+
+
+def test_moved_insertion_carries_its_zone_along(face):
+    mu = face.muscles[ACTUATOR_INDEX["zygomatic_major_l"]]
+    offset = np.array([-3.0, 2.0])
+    moved = muscles.move_insertion(face, mu, offset)
+    V = face.vertices[:, :2]
+
+    def centroid(m):
+        w = np.asarray(m.zone_weights)
+        return (V[np.asarray(m.zone_vertices)] * w[:, None]).sum(0) / w.sum()
+
+    np.testing.assert_allclose(centroid(moved) - centroid(mu), offset, atol=0.6)
+    assert np.linalg.norm(moved.insertion[:2] - (mu.insertion[:2] + offset)) < 2.0   # nearest vertex
+    assert not np.asarray(face.fixed)[np.asarray(moved.zone_vertices)].any()
+    assert muscles.move_insertion(face, mu, np.array([500.0, 0.0])) is None     # off the skin
+
+
+def test_insertion_derivatives_predict_a_moved_insertions_response(face, phys):
+    """∂U/∂s (central differences at ±5 % of the length) predicts more than half of what a 3 %
+    move of a linear insertion along x changes in its response (median over the 27).  The mesh is
+    discrete — the insertion vertex snaps to the nearest vertex, so the response is not smooth in
+    s — and for the two risorius, moved along their own horizontal line, the first-order
+    prediction is worse than none at this small step.  Sphincters and the jaw have none."""
+    import dataclasses
+
+    from solver.physics import insertion_derivatives
+    dU = insertion_derivatives(face, phys)
+    assert dU.shape == (phys.U.shape[0], len(ACTUATOR_IDS), 2)
+    kinds = np.array([m.kind for m in face.muscles])
+    assert np.all(dU[:, kinds != "linear"] == 0) and np.all(np.abs(dU[:, kinds == "linear"]).max(0) > 0)
+    s = 0.03
+    moved = [muscles.move_insertion(face, m, np.array([s * muscles.muscle_length(m), 0.0]))
+             if m.kind == "linear" else m for m in face.muscles]
+    U_moved = muscles.muscle_responses(dataclasses.replace(face, muscles=tuple(moved)), phys.K, phys.free).U
+    lin = np.flatnonzero(kinds == "linear")
+    err_plain = np.linalg.norm(U_moved[:, lin] - phys.U[:, lin], axis=0)
+    err_first = np.linalg.norm(U_moved[:, lin] - phys.U[:, lin] - s * dU[:, lin, 0], axis=0)
+    ratio = err_first / err_plain
+    worse = {face.muscles[j].id for j in lin[ratio >= 1.0]}
+    assert np.median(ratio) < 0.5 and worse <= {"risorius_l", "risorius_r"}, (np.round(ratio, 2), worse)
