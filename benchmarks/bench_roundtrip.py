@@ -184,7 +184,10 @@ def main(argv=None) -> int:
         "0.3%; active groups r ≥ 0.9; inactive groups' peak ≤ 15% of the top active group's peak; left-only "
         "smile: `_r` peak ≤ 15% of `_l`.",
         "",
-        "*landmarks* are the shape keys' `U a` (what the .blend shows); *vertices* are the reported "
+        "*landmarks* are the shape keys' `U a` (what the .blend shows; with `calibrate_insertions` the "
+        "shape keys are the generic face's responses with each linear muscle's insertion moved by the "
+        "shift calibrated on the clip, `FaceTracker.insertion_shift`, and every frame's landmarks are "
+        "those of the final calibration); *vertices* are the reported "
         "displacements: `U a` plus, at each measured vertex, the posterior share of the measured motion it "
         "does not explain (`TrackerOptions.residual_motion`).  "
         "Extra columns: *observed lm* = the landmarks of those displacements; *U a v* = the vertices of "
@@ -192,7 +195,7 @@ def main(argv=None) -> int:
         "*Ψq̂ lm*, *Ψq̂ v* = landmark and vertex RMS of the Kalman estimate itself (modal "
         "basis) instead of the shape keys `U a`; *exact-fit leak* = the largest inactive group of the best "
         "bounded fit of the 36 shape keys to the true apex motion (no flow, no noise) — the identifiability "
-        "limit of the muscle set; what limits *vertices*: *measured* = the flow's own last-pass vertex motion "
+        "limit of the muscle set (the shape keys as analysed: calibrated, if so); what limits *vertices*: *measured* = the flow's own last-pass vertex motion "
         "(mapped by 𝓜) at the same vertices; *span floor* = the best per-frame fit of the 36 shape keys to "
         "the true motion, with any actuations / with actuations in the feed-forward's bounds (no "
         "estimate `U a` can do better).",

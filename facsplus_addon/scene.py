@@ -970,14 +970,17 @@ def write_conversion(scene, result, face=None) -> dict:
     if actuations.shape != (len(frames), len(ACTUATOR_IDS)) or pose.shape != (len(frames), 4):
         raise SceneError(f"result arrays do not match its {len(frames)} frames")
     physics = result.physics
-    if physics is None or getattr(physics, "U", None) is None:
+    responses = getattr(result, "responses", None)
+    if responses is None:
+        responses = None if physics is None else getattr(physics, "U", None)
+    if responses is None:
         raise SceneError("the result carries no muscle responses (physics)")
     n = len(model.vertices)
     face = face or face_object(scene)
     if placement is None:   # a CSV holds no mesh: use the placement of the face in the scene
         placement = scene_placement(face, model)
-    if np.shape(physics.U) != (3 * n, len(ACTUATOR_IDS)) or np.shape(placement.vertices) != (n, 3):
-        raise SceneError(f"the result's physics {np.shape(physics.U)} or placement "
+    if np.shape(responses) != (3 * n, len(ACTUATOR_IDS)) or np.shape(placement.vertices) != (n, 3):
+        raise SceneError(f"the result's muscle responses {np.shape(responses)} or placement "
                          f"{np.shape(placement.vertices)} does not fit its {n}-vertex face model")
     rec = video_record(scene)
     path = os.path.abspath(info.path) if info.path else ""
@@ -1010,7 +1013,7 @@ def write_conversion(scene, result, face=None) -> dict:
         remove_result(scene)
         apply_placement(face, placement)
         t1 = time.perf_counter()
-        bake_muscle_keys(face, physics.U)
+        bake_muscle_keys(face, responses)
         add_actuation_drivers(face)
         t_keys = time.perf_counter() - t1
         t_new, s_new, roll_new = compose_pose(placement, model, pose)

@@ -355,18 +355,11 @@ class ModalEstimator:
         Pxy = model.Phi[xy_rows]
         Wd = Pxy.T @ Pxy                                   # displacement metric on q
         S = model.S
-        N0 = S.T @ Wd @ S
-        N = N0 + o.ridge * np.trace(N0) / len(N0) * np.eye(len(N0))
-        self.N, self.Fb = N, S.T @ Wd                      # normal equations of the feed-forward
-        # Relaxation below the resting tone (a lower bound < 0) under the sparsity prior on |a|:
-        # a = a⁺ − a⁻ with a⁺, a⁻ ≥ 0, whose normal matrix [[N, −N], [−N, N]] is singular along
-        # a⁺ = a⁻; the ridge makes the split unique (a⁺ a⁻ = 0 at the minimum).
-        self._N_split = None
-        if o.feedforward_bounds is not None and o.feedforward_bounds[0] < 0:
-            n_a = len(N)
-            self._N_split = np.block([[N, -N], [-N, N]]) + (
-                max(o.ridge, 1e-9) * np.trace(N0) / n_a * np.eye(2 * n_a))
         self.Wd, self.n_visible = Wd, len(xy_rows)
+        self.Pxy = Pxy
+        N0 = S.T @ Wd @ S
+        self._set_normal_equations(S)
+        N = self.N
         # Sparsity weights (feedforward): each muscle's visible static response norm ‖Ψ_xy S_i‖
         # (mm per unit actuation), or their mean for a prior uniform in actuation.
         nrm = np.sqrt(np.diag(N))
@@ -394,6 +387,7 @@ class ModalEstimator:
         self._span_solve = (V[:, keep] / ev[keep]) @ V[:, keep].T @ self.Fb      # (36, k)
         self.F = np.linalg.solve(N, self.Fb)               # (36, k): unconstrained a_ff = F q̂
         self.Pi = S @ self.F                               # projection onto the muscles' static span
+                                                           # (of the generic face: the synthesis model)
         # Process noise Λp = Bd Σa Bdᵀ + residual (Eq. 5.4's G n_p); residual in mm RMS per mode.
         col_rms = np.sqrt((Pxy ** 2).mean(0)) + 1e-12
         qr = (o.residual_sigma_mm / col_rms) ** 2
@@ -404,6 +398,28 @@ class ModalEstimator:
         self.reset()
 
     # -- state ------------------------------------------------------------------------------------
+    def _set_normal_equations(self, S: np.ndarray) -> None:
+        """The feed-forward's normal equations for the static responses ``S`` (k × 36)."""
+        o, Wd = self.o, self.Wd
+        N0 = S.T @ Wd @ S
+        N = N0 + o.ridge * np.trace(N0) / len(N0) * np.eye(len(N0))
+        self.N, self.Fb = N, S.T @ Wd                      # normal equations of the feed-forward
+        # Relaxation below the resting tone (a lower bound < 0) under the sparsity prior on |a|:
+        # a = a⁺ − a⁻ with a⁺, a⁻ ≥ 0, whose normal matrix [[N, −N], [−N, N]] is singular along
+        # a⁺ = a⁻; the ridge makes the split unique (a⁺ a⁻ = 0 at the minimum).
+        self._N_split = None
+        if o.feedforward_bounds is not None and o.feedforward_bounds[0] < 0:
+            n_a = len(N)
+            self._N_split = np.block([[N, -N], [-N, N]]) + (
+                max(o.ridge, 1e-9) * np.trace(N0) / n_a * np.eye(2 * n_a))
+
+    def set_feedforward_responses(self, S: np.ndarray | None) -> None:
+        """The static responses (k × 36) the feed-forward fits to the estimate: a face's own
+        (``FaceTracker``'s insertion calibration), or ``None`` for the model's.  The sparsity
+        prior's threshold and weights, and the regulator's reference, stay the model's."""
+        S = self.model.S if S is None else np.asarray(S, dtype=np.float64)
+        self._set_normal_equations(S)
+
     def reset(self):
         k = self.model.k
         self.x = np.zeros(2 * k)          # Kalman estimate X̂
@@ -671,6 +687,9 @@ class FrameResult:
     innovation: float               # RMS innovation of the measured vertices (px)
     confidence: float               # [0, 1]
     success: bool
+    # (36, 2) the insertions' calibrated shifts (fraction of each muscle's length, x and y) the
+    # frame's U was built with (TrackerOptions.calibrate_insertions), else None
+    insertion_shift: np.ndarray | None = None
 
 
 def _sample_at(image: np.ndarray, pts: np.ndarray, border) -> np.ndarray:
@@ -796,6 +815,21 @@ class TrackerOptions:
     # synthesis and flow a frame (`accurate` only).  Round trip, accurate, vertices px: disgust
     # 0.252 → 0.237, anger 0.296 → 0.286, raise_brow 0.241 → 0.226, the smile 0.230 → 0.233.
     residual_pass: bool = False
+    # Per-subject calibration of the linear muscles' insertions (FaceTracker.insertion_shift; the
+    # thesis's §8.6 names its "generic muscles and attachments" as a limit of the model): the
+    # generic face's insertions are not this face's, and a moved insertion is otherwise imitated
+    # by other muscles (a buccinator beside a zygomatic).  Each frame's measurement adds to a
+    # least-squares estimate of every linear muscle's insertion shift (a fraction of its length,
+    # in x and y) from the first-order change of its response (solver.muscles.insertion_derivatives);
+    # the feed-forward, the landmarks and the displacements use the calibrated responses
+    # U + ∂U/∂s · s, which are also the shape keys of the .blend (ConversionResult.muscle_responses).
+    calibrate_insertions: bool = False
+    insertion_prior: float = 0.05       # s.d. of the prior on each shift (fraction of the length)
+    insertion_limit: float = 0.1        # |shift| at most this (the first-order model's reach)
+    # The measurement's information is divided by this before it meets the prior: flow errors are
+    # correlated over the flow's windows and biased over frames, so a frame's ~1000 vertices carry
+    # far fewer independent constraints than their count.
+    insertion_deflation: float = 300.0
     iterations: int = 2                 # at most this many analysis-by-synthesis passes per frame
     iteration_tol_px: float = 0.1       # ... stopping when a pass moves the estimate less (RMS px)
     # The head pose the first pass starts from: the last pose advanced by its last frame-to-frame
@@ -883,6 +917,21 @@ class FaceTracker:
         ff_rows = rows if opts.feedforward_on == "measured" else allrows
         self.est = ModalEstimator(self.rm, 1.0 / self.fps, xy_rows=ff_rows, options=opts.estimator)
         self.lm_idx = np.array([model.landmarks[name] for name in LANDMARK_NAMES])
+        self._allrows = allrows
+        self._U0 = np.asarray(self.rm.U)
+        self._dU = None
+        if opts.calibrate_insertions:
+            if not (opts.insertion_prior > 0 and opts.insertion_limit > 0 and opts.insertion_deflation > 0):
+                raise EstimationError("insertion_prior, insertion_limit and insertion_deflation must be > 0")
+            from .physics import insertion_derivatives
+            dU = insertion_derivatives(model, physics)                      # (3n, 36, 2) mm
+            self._dU = dU.transpose(0, 2, 1).reshape(3 * n, 2 * N_ACTUATORS)  # columns: x of 36, y of 36
+            self._shift_cols = np.flatnonzero(np.abs(self._dU).max(0) > 0)    # linear muscles' x, y
+            # ∂U/∂s at the measured vertices in placement px (v, 2, m)
+            dU_xy = self._dU[allrows].reshape(n, 2, 2 * N_ACTUATORS)[self.meas_idx][:, :, self._shift_cols]
+            self._dU_meas_px = np.ascontiguousarray(np.einsum("ij,vjk->vik", self.L, dU_xy))
+            # modal coordinates of the derivatives on the feed-forward's rows (its Ψ_xy)
+            self._dS = np.linalg.lstsq(self.est.Pxy, self._dU[ff_rows], rcond=None)[0]
         # Re-acquisition template: the placement frame's face box (normalised cross-correlation).
         x0, y0, x1, y1 = m.box
         self.template = (self.ref[y0:y1, x0:x1] * 255).astype(np.uint8)
@@ -911,6 +960,104 @@ class FaceTracker:
         # (v, 2) mm at meas_idx: what the last frame's displacements add to U a
         # (residual_motion; None: nothing, the frame was not used or the option is off)
         self.residual_mm = None
+        self._shift = np.zeros(2 * N_ACTUATORS)
+        self._U = self._U0
+        if self._dU is not None:
+            m = len(self._shift_cols)
+            self._shift_info, self._shift_rhs = np.zeros((m, m)), np.zeros(m)
+            self._set_shift(self._shift)
+
+    # -- per-subject insertions ----------------------------------------------------------------------
+    @property
+    def insertion_shift(self) -> np.ndarray | None:
+        """(36, 2) each muscle's calibrated insertion shift so far, as a fraction of its length
+        in x and y (0 for the sphincters and the jaw); None without ``calibrate_insertions``."""
+        return None if self._dU is None else self._shift.reshape(2, N_ACTUATORS).T.copy()
+
+    @property
+    def muscle_responses(self) -> np.ndarray:
+        """(3n, 36) mm per unit actuation: the static responses ``U a`` uses (the shape keys) —
+        the model's, moved by the calibrated insertion shifts."""
+        return self._U
+
+    def recalibrated_landmarks(self, landmarks_px, actuations, poses, shifts, scale: float = 1.0):
+        """(T, 14, 2) ``landmarks_px`` (reported frame by frame, each with the insertion shifts
+        of its time, ``shifts`` (T, 36, 2)) moved to those of the final calibration
+        (:attr:`insertion_shift`), so every frame's landmarks are the final shape keys' ``U a`` —
+        as the .blend shows them.  ``poses`` (T, 4) as reported; ``scale``: px of the reported
+        landmarks per px of this tracker (``1 / WorkingScale.s``).  A streaming caller of
+        :meth:`step` gets each frame's landmarks with the calibration of its time; a conversion
+        (``solver.pipeline.run_conversion``) moves them all to the final one with this."""
+        from .pose import Pose
+        out = np.array(landmarks_px, dtype=np.float64, copy=True)
+        if self._dU is None:
+            return out
+        rows = (3 * self.lm_idx[:, None] + np.arange(2)[None]).ravel()            # x, y of each landmark
+        dU = self._dU[rows].reshape(len(self.lm_idx), 2, 2 * N_ACTUATORS)          # mm per unit shift
+        final = self._shift
+        for t, (a, p, sh) in enumerate(zip(actuations, poses, shifts)):
+            sh = np.asarray(sh, dtype=np.float64)
+            ds = (final - sh.T.ravel()) * np.tile(np.asarray(a, dtype=np.float64), 2)
+            d_px = (dU @ ds) @ self.L.T                                            # placement px
+            out[t] += scale * d_px @ Pose(*p).matrix.T
+        return out
+
+    def recalibrated_residual(self, residual_mm, actuations, shifts):
+        """(T, v, 2) ``residual_mm`` (each frame's :attr:`residual_mm`, reported against the
+        shape keys of its time) against the final calibration's: ``U a`` plus it stays the
+        displacement each frame reported at the measured vertices."""
+        out = np.array(residual_mm, dtype=np.float32, copy=True)
+        if self._dU is None:
+            return out
+        mi = self.meas_idx
+        rows = (3 * mi[:, None] + np.arange(2)[None]).ravel()
+        dU = self._dU[rows].reshape(len(mi), 2, 2 * N_ACTUATORS)
+        for t, (a, sh) in enumerate(zip(actuations, shifts)):
+            ds = (np.asarray(sh, dtype=np.float64).T.ravel() - self._shift) * np.tile(np.asarray(a, np.float64), 2)
+            out[t] += (dU @ ds).astype(np.float32)
+        return out
+
+    def _set_shift(self, shift: np.ndarray) -> None:
+        self._shift = shift
+        sx, sy = shift[:N_ACTUATORS], shift[N_ACTUATORS:]
+        self._U = self._U0 + self._dU[:, :N_ACTUATORS] * sx + self._dU[:, N_ACTUATORS:] * sy
+        self.U_xy = self._U[self._allrows]
+        self.est.set_feedforward_responses(
+            self.rm.S + self._dS[:, :N_ACTUATORS] * sx + self._dS[:, N_ACTUATORS:] * sy)
+
+    def _update_insertion_shift(self, a: np.ndarray) -> None:
+        """Add this frame's measurement to the least-squares estimate of the insertion shifts s
+        (beyond the thesis: §8.6 names its "generic muscles and attachments" as a limit of the
+        model).
+
+        With the actuations ``a`` held, the measured vertex motion ``y`` (placement px, the
+        information ``Λm⁻¹`` of the flow mapped by 𝓜, robust weights) is modelled as
+        ``(U + ∂U/∂s · s) a``: linear in s, with columns ``∂U_i/∂s · a_i``.  Normal equations are
+        summed over the frames; the posterior mean under the prior ``s ~ N(0, insertion_prior²)``
+        (measurement information divided by ``insertion_deflation``) is clipped to
+        ±``insertion_limit``.  A muscle relaxing (a < 0) adds nothing: its insertion barely moves.
+        """
+        o = self.o
+        cols = self._shift_cols
+        act = np.maximum(np.tile(a, 2), 0.0)[cols]
+        if not act.any():
+            return
+        mi = self.meas_idx
+        r = self.last_measurement - (self.U_xy @ a).reshape(-1, 2)[mi] @ self.L.T     # px
+        i11, i12, i22 = self._last_info_px
+        if self._last_robust is not None:
+            w = np.maximum(self._last_robust, 1e-6)
+            i11, i12, i22 = i11 * w, i12 * w, i22 * w
+        g0, g1 = self._dU_meas_px[:, 0] * act, self._dU_meas_px[:, 1] * act          # (v, m) px
+        h0 = i11[:, None] * g0 + i12[:, None] * g1                                  # Λm⁻¹ G
+        h1 = i12[:, None] * g0 + i22[:, None] * g1
+        self._shift_info += g0.T @ h0 + g1.T @ h1
+        self._shift_rhs += h0.T @ r[:, 0] + h1.T @ r[:, 1]
+        A = self._shift_info / o.insertion_deflation + np.eye(len(cols)) / o.insertion_prior ** 2
+        shift = np.zeros(2 * N_ACTUATORS)
+        shift[cols] = np.clip(np.linalg.solve(A, self._shift_rhs / o.insertion_deflation),
+                              -o.insertion_limit, o.insertion_limit)
+        self._set_shift(shift)
 
     @property
     def clipped_count(self) -> int:
@@ -1280,6 +1427,8 @@ class FaceTracker:
         est.a, est._a_raw = est.control(est.x)
         est.advance_model()
         self._prev_disp_px = self._disp_px(est.x[:k])
+        if success and self._dU is not None and self.last_measurement is not None:
+            self._update_insertion_shift(est.a)
         if success and self.o.residual_motion and self.last_measurement is not None:
             if self.o.residual_pass and not given:
                 self._measure_around_observed(g, est.a)
@@ -1399,7 +1548,7 @@ class FaceTracker:
 
     def _result(self, a, innovation, confidence, success) -> FrameResult:
         n = self.mapping.n_vertices
-        disp = (self.rm.U @ a).reshape(n, 3)
+        disp = (self._U @ a).reshape(n, 3)
         # The landmarks are the synthesised face's (U a): the .blend's shape keys must put them
         # where the CSV says (issue 6); the displacements add the observed residual.
         lm = self.mapping.vertex_px[self.lm_idx] + disp[self.lm_idx, :2] @ self.L.T
@@ -1409,7 +1558,8 @@ class FaceTracker:
                            modal=self.rm.to_modes @ self.est.x[:self.rm.k],
                            displacements=disp, landmarks_px=self.pose.apply(lm),
                            pose=self.pose.as_tuple(), innovation=innovation,
-                           confidence=confidence, success=bool(success))
+                           confidence=confidence, success=bool(success),
+                           insertion_shift=self.insertion_shift)
 
 
 # ------------------------------------------------------------------------------------------------

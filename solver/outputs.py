@@ -87,7 +87,7 @@ def write_result(path: str | os.PathLike, result, metadata: dict) -> None:
     """The ``--result`` archive: every per-frame estimator output plus the JSON metadata.
 
     Extra arrays for re-applying the result to a scene: the placement's fitted vertices and
-    similarity, and the model hash.
+    similarity, the model hash and, when the insertions were calibrated, their shifts (36, 2).
     """
     arrays = {k: np.asarray(getattr(result, k)) for k in RESULT_ARRAYS}
     p = result.placement
@@ -96,6 +96,9 @@ def write_result(path: str | os.PathLike, result, metadata: dict) -> None:
         arrays["placement_similarity"] = np.array([p.scale, p.roll_deg, *p.translation], dtype=np.float64)
         arrays["placement_frame"] = np.array(p.frame)
         arrays["placement_image_size"] = np.array(p.image_size)
+    shift = getattr(result, "insertion_shift", None)
+    if shift is not None:
+        arrays["insertion_shift"] = np.asarray(shift, dtype=np.float64)
     arrays["metadata_json"] = np.array(json.dumps(metadata))
     with open(path, "wb") as f:
         np.savez_compressed(f, **arrays)

@@ -68,8 +68,18 @@ class QualityError(ValueError):
 #: (``TrackerOptions.residual_pass``; the actuations do not change): disgust's vertices 0.252 →
 #: 0.237 px, anger's 0.296 → 0.286 (three seeds: disgust 0.252 / 0.252 / 0.246 → 0.237 / 0.237 /
 #: 0.232), for one more synthesis and flow a frame.
+#: ``accurate`` calibrates each linear muscle's insertion to the face (``calibrate_insertions``):
+#: the shape keys are the generic responses with the calibrated shifts.  Round trip, perturbed
+#: landmarks px: raise_brow 0.330 → 0.287, the combination 0.334 → 0.290, disgust 0.321 → 0.277,
+#: the smile 0.257 → 0.237; crosstalk: the left-only smile's buccinator 0.17 → 0.08, the
+#: combination's 0.15 → 0.08, the smile's 0.20 → 0.16 (three seeds: 11 → 10 goals missed).  The
+#: calibrated shifts point where the generator moved the active insertions (cosine ≥ 0.9 for 15
+#: of the 20 active linear muscles of four cases).  Real clip: the mouth corners 3.56 → 2.50 px from a Lucas–Kanade track on average
+#: (95th percentile 5.55 → 6.02).  Not in ``fast``: about 3 ms a frame, which its 60 frames/s goal
+#: has no room for.
 QUALITY_PRESETS = {
     "accurate": {"iterations": 2, "max_face_px": 320.0, "warp_iterations": 6, "residual_pass": True,
+                 "calibrate_insertions": True,
                  "flow_options": {"edge": None, "sigma": (5.0, 7.0), "refine": 10.0},
                  "estimator": {"sparsity_groups": MUSCLE_PARTS, "sparsity_group_share": 0.5}},
     "fast": {"iterations": 1, "max_face_px": 200.0,
@@ -156,6 +166,18 @@ class ConversionResult:
     # What the tracker's displacements add to U a at its measured vertices (FaceTracker.residual_mm)
     residual_vertices: np.ndarray | None = None      # (v,) vertex indices
     residual_mm: np.ndarray | None = None            # (T, v, 2) float16 mm
+    # With the insertions calibrated to the face (TrackerOptions.calibrate_insertions): each linear
+    # muscle's insertion shift (36, 2; fraction of its length in x, y) and the static responses it
+    # gives (3n, 36 mm per unit actuation) — the .blend's shape keys; None: the model's own.
+    insertion_shift: np.ndarray | None = None
+    muscle_responses: np.ndarray | None = None
+
+    @property
+    def responses(self) -> np.ndarray | None:
+        """(3n, 36) the static responses ``U`` of this result's shape keys."""
+        if self.muscle_responses is not None:
+            return self.muscle_responses
+        return None if self.physics is None else self.physics.U
 
     @property
     def displacements(self) -> np.ndarray | None:
@@ -166,10 +188,10 @@ class ConversionResult:
         the actuations on demand."""
         if self.stored_displacements is not None:
             return self.stored_displacements
-        if self.physics is None:
+        if self.responses is None:
             return None
         a = np.asarray(self.actuations, dtype=np.float32)
-        U = np.asarray(self.physics.U, dtype=np.float32)
+        U = np.asarray(self.responses, dtype=np.float32)
         d = (a @ U.T).reshape(len(a), -1, 3)
         if self.residual_mm is not None:
             d[:, self.residual_vertices, :2] += self.residual_mm.astype(np.float32)
@@ -363,6 +385,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
     confidence = np.zeros(n_total, np.float32)
     success = np.zeros(n_total, bool)
     residual = None                      # (n_total, v, 2) once the tracker exists
+    shifts = None                        # (n_total, 36, 2) with calibrate_insertions
 
     frames_q: queue.Queue = queue.Queue(maxsize=8)
     stop = threading.Event()
@@ -391,6 +414,8 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
                 tracker = FaceTracker(model, physics, working.placement, gray, video.fps, **options)
                 if tracker.o.residual_motion:
                     residual = np.zeros((n_total, len(tracker.meas_idx), 2), np.float16)
+                if tracker.insertion_shift is not None:
+                    shifts = np.zeros((n_total, N_ACTUATORS, 2), np.float32)
                 result = None
             else:
                 result = working.result(tracker.step(gray))
@@ -415,6 +440,8 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
                 success[row] = result.success
                 if residual is not None and tracker.residual_mm is not None:
                     residual[row] = tracker.residual_mm
+                if shifts is not None:
+                    shifts[row] = result.insertion_shift
             row += 1
             if progress is not None:
                 elapsed = time.perf_counter() - t_loop
@@ -426,6 +453,16 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
     if row == 0:
         raise VideoError(f"no frame in {start}..{end} decodes: {video.path}")
     sl = slice(0, row)  # a stream that ends early keeps what decoded
+    shift = responses = None
+    if shifts is not None:
+        # Every frame as the final calibration's shape keys show it (the frames before it was
+        # complete were reported with the shifts of their time); the displacements at the
+        # measured vertices stay as reported.
+        landmarks_px[sl] = tracker.recalibrated_landmarks(landmarks_px[sl], actuations[sl], pose[sl],
+                                                          shifts[sl], scale=1.0 / working.s)
+        if residual is not None:
+            residual[sl] = tracker.recalibrated_residual(residual[sl], actuations[sl], shifts[sl])
+        shift, responses = tracker.insertion_shift, tracker.muscle_responses.copy()
     timings["total"] = time.perf_counter() - t_total
     return ConversionResult(
         video=video, frames=frames[sl], timestamps=timestamps[sl], actuations=actuations[sl],
@@ -435,7 +472,8 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
         auto_placed=auto, clipped_actuations=int(getattr(tracker, "clipped_count", 0)), quality=quality,
         requested_end=int(end),
         residual_vertices=None if residual is None else tracker.meas_idx.copy(),
-        residual_mm=None if residual is None else residual[sl])
+        residual_mm=None if residual is None else residual[sl],
+        insertion_shift=shift, muscle_responses=responses)
 
 
 def metadata(result: ConversionResult, *, facsplus_version: str, blender_version: str | None,
@@ -450,12 +488,45 @@ def metadata(result: ConversionResult, *, facsplus_version: str, blender_version
         "landmarks": result.landmarks.as_dict() if result.landmarks is not None else None,
         "range": [int(result.frames[0]), int(result.frames[-1])],
         "parameters": {"auto_placed": result.auto_placed, "quality": result.quality,
-                       "actuators": list(ACTUATOR_IDS), **(parameters or {})},
+                       "actuators": list(ACTUATOR_IDS),
+                       # the calibrated insertions: {linear muscle: [x, y]} as fractions of its
+                       # length (x = subject's left, y = up); what the shape keys were built with
+                       "insertion_shift": None if result.insertion_shift is None else {
+                           a: [round(float(x), 6), round(float(y), 6)]
+                           for a, (x, y) in zip(ACTUATOR_IDS, result.insertion_shift) if x or y},
+                       **(parameters or {})},
         "timings_s": {k: round(float(result.timings.get(k, 0.0)), 4)
                       for k in ("decode", "flow", "estimation", "keyframes", "save", "total")},
         "frames_failed": result.frames_failed,
         "clipped_actuations": result.clipped_actuations,
     }
+
+
+def calibrated_responses(model, physics, shift) -> np.ndarray:
+    """(3n, 36) the static responses ``U + ∂U/∂s · s`` of insertions shifted by ``shift`` (36, 2)
+    (as :meth:`solver.estimation.FaceTracker.responses_for`)."""
+    from .physics import insertion_derivatives
+    dU = insertion_derivatives(model, physics)                      # (3n, 36, 2)
+    return np.asarray(physics.U) + (dU * np.asarray(shift, dtype=np.float64)[None]).sum(-1)
+
+
+def _sidecar_insertion_shift(csv_path: str, model) -> np.ndarray | None:
+    """(36, 2) the insertion shifts in the JSON beside a CSV (same stem, as ``convert`` names its
+    outputs), when it is this face model's; None otherwise (the model's own responses)."""
+    import json
+    side = os.path.splitext(csv_path)[0] + ".json"
+    try:
+        with open(side, encoding="utf-8") as f:
+            meta = json.load(f)
+        table = (meta.get("parameters") or {}).get("insertion_shift")
+        if not table or meta.get("model_hash") != model.hash():
+            return None
+        shift = np.zeros((N_ACTUATORS, 2))
+        for name, (x, y) in table.items():
+            shift[ACTUATOR_IDS.index(name)] = (float(x), float(y))
+        return shift
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None
 
 
 class ResultFileError(ValueError):
@@ -481,7 +552,9 @@ def load_result(path, image_size=None) -> ConversionResult:
     placement frame (neutral: pose identity, all actuations 0) and ``image_size`` (the video's
     (width, height), e.g. from Blender's clip) is given, the face is fitted again to that row's
     landmarks — the same deterministic fit, so the same mesh; otherwise ``placement`` is ``None``
-    and the caller keeps the face already in the scene.
+    and the caller keeps the face already in the scene.  The calibrated insertions (``accurate``)
+    are in the ``.npz``; for a CSV, in the JSON beside it with the same stem (``convert``'s
+    naming), else the shape keys are the model's own.
     """
     import json
     import zipfile
@@ -506,14 +579,22 @@ def load_result(path, image_size=None) -> ConversionResult:
                     raise ResultFileError(f"{os.path.basename(path)} was made with another face model "
                                           f"(model_hash {str(meta.get('model_hash'))[:12]}...)")
                 placement = _placement_from_arrays(z, n)
+                shift = np.asarray(z["insertion_shift"], dtype=np.float64) if "insertion_shift" in z.files else None
+                if shift is not None and shift.shape != (N_ACTUATORS, 2):
+                    raise ResultFileError(f"{os.path.basename(path)}: insertion_shift has shape {shift.shape}")
         except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
             if isinstance(exc, ResultFileError):
                 raise
             raise ResultFileError(f"{os.path.basename(path)}: not a FACS+ result archive") from None
         landmarks = parse_landmarks(meta["landmarks"]) if meta.get("landmarks") else None
+        physics = face_physics(model)
+        responses = None
+        if shift is not None:
+            responses = calibrated_responses(model, physics, shift)
         return ConversionResult(video=VideoInfo(**meta["video"]), placement=placement, model=model,
-                                physics=face_physics(model), landmarks=landmarks,
-                                clipped_actuations=int(meta.get("clipped_actuations", 0)), **arrays)
+                                physics=physics, landmarks=landmarks,
+                                clipped_actuations=int(meta.get("clipped_actuations", 0)),
+                                insertion_shift=shift, muscle_responses=responses, **arrays)
     try:
         cols = read_csv(path)
     except (OSError, ValueError) as exc:
@@ -523,6 +604,7 @@ def load_result(path, image_size=None) -> ConversionResult:
     lms = np.stack([np.column_stack([cols[f"lm_{nm}_x"], cols[f"lm_{nm}_y"]]) for nm in LANDMARK_NAMES], 1)
     pose = np.column_stack([cols["pose_tx"], cols["pose_ty"], cols["pose_scale"], cols["pose_roll"]])
     physics = face_physics(model)
+    shift = _sidecar_insertion_shift(path, model)
     width, height = (int(s) for s in image_size) if image_size is not None else (0, 0)
     result = ConversionResult(
         video=VideoInfo(path="", width=width, height=height, fps=0.0, frames=T),
@@ -530,7 +612,8 @@ def load_result(path, image_size=None) -> ConversionResult:
         actuations=acts.astype(np.float32), modal=np.zeros((T, physics.modes.shape[1]), np.float32),
         landmarks_px=lms.astype(np.float32), pose=pose, innovation=np.zeros(T, np.float32),
         confidence=cols["confidence"].astype(np.float32), success=cols["success"].astype(bool),
-        model=model, physics=physics)
+        model=model, physics=physics, insertion_shift=shift,
+        muscle_responses=None if shift is None else calibrated_responses(model, physics, shift))
     neutral = np.allclose(pose[0], (0, 0, 1, 0), atol=1e-6) and np.allclose(acts[0], 0, atol=1e-6)
     if neutral and image_size is not None:
         points = {nm: (float(x), float(y)) for nm, (x, y) in zip(LANDMARK_NAMES, lms[0])}

@@ -126,36 +126,30 @@ def head_motion(frames: int, center, *, seed: int = 0, translation_px: float = 3
                  (float(center[0]), float(center[1]))) for i in range(frames)]
 
 
-def perturb_model(model, *, seed: int = 1, insertion_shift: float = 0.1):
-    """The generic face with every linear muscle's insertion moved on the skin by up to
-    ``insertion_shift`` of its length (random direction; its zone of influence moves with it)."""
-    import dataclasses
-    from scipy.interpolate import LinearNDInterpolator
+def insertion_offsets(model, *, seed: int = 1, insertion_shift: float = 0.1) -> dict:
+    """``{muscle id: (2,) mm}``: the in-plane moves :func:`perturb_model` gives the linear
+    muscles' insertions, each up to ``insertion_shift`` of its length in a random direction (the
+    truth an insertion calibration is checked against)."""
+    from .muscles import muscle_length
     rng = np.random.default_rng(seed)
-    V = np.asarray(model.vertices, dtype=np.float64)
-    muscles = []
+    out = {}
     for mu in model.muscles:
-        if mu.kind != "linear":
-            muscles.append(mu)          # sphincter rings and the jaw keep their geometry
-            continue
-        length = float(np.linalg.norm(np.asarray(mu.insertion) - np.asarray(mu.origin)))
-        d = rng.normal(size=2)
-        d *= rng.uniform(0.5, 1.0) * insertion_shift * length / np.linalg.norm(d)
-        w = np.zeros(len(V))
-        w[np.asarray(mu.zone_vertices)] = np.asarray(mu.zone_weights)
-        moved = LinearNDInterpolator(V[:, :2], w, fill_value=0.0)(V[:, :2] - d)
-        moved[np.asarray(model.fixed, bool)] = 0.0
-        zone = np.flatnonzero(moved > 1e-3)
-        if len(zone) < 3:
-            muscles.append(mu)
-            continue
-        target = np.asarray(mu.insertion, dtype=np.float64) + np.array([d[0], d[1], 0.0])
-        cand = zone[np.argsort(np.linalg.norm(V[zone, :2] - target[:2], axis=1))]
-        iv = int(cand[0])
-        path = np.asarray(mu.path, dtype=np.float64).copy()
-        path[-1] = V[iv]
-        muscles.append(dataclasses.replace(mu, insertion=V[iv].copy(), path=path, zone_vertices=zone,
-                                           zone_weights=np.clip(moved[zone], 1e-3, 1.0), insertion_vertex=iv))
+        if mu.kind == "linear":
+            d = rng.normal(size=2)
+            d *= rng.uniform(0.5, 1.0) * insertion_shift * muscle_length(mu) / np.linalg.norm(d)
+            out[mu.id] = d
+    return out
+
+
+def perturb_model(model, *, seed: int = 1, insertion_shift: float = 0.1):
+    """The generic face with every linear muscle's insertion moved on the skin by
+    :func:`insertion_offsets` (its zone of influence moves with it,
+    :func:`solver.muscles.move_insertion`); sphincter rings and the jaw keep their geometry."""
+    import dataclasses
+    from .muscles import move_insertion
+    offsets = insertion_offsets(model, seed=seed, insertion_shift=insertion_shift)
+    muscles = [move_insertion(model, mu, offsets[mu.id]) or mu if mu.id in offsets else mu
+               for mu in model.muscles]
     return dataclasses.replace(model, muscles=tuple(muscles))
 
 
@@ -415,17 +409,24 @@ def analyse(clip: Clip, model, physics, placement, fps: float, *, max_face_px=No
         m_ = tr.last_measurement
         measured.append(np.full((len(measured_idx), 2), np.nan) if m_ is None else m_ / ws.s)
         info.append(np.full(len(measured_idx), np.nan) if m_ is None else tr.last_measurement_info)
+    landmarks = np.array([r.landmarks_px for r in res])
+    if tr.insertion_shift is not None:     # the landmarks of the final shape keys, as the pipeline's
+        landmarks = tr.recalibrated_landmarks(landmarks, [r.actuations for r in res], [r.pose for r in res],
+                                              [r.insertion_shift for r in res], scale=1.0 / ws.s)
     if ws.s != 1.0:
         clipped = tr.est.clip_count
+        stepped = tr
         tr = FaceTracker(model, physics, placement, clip.frames[0], fps, **tracker_options)
         tr.est.clip_count = clipped
+        if stepped.insertion_shift is not None:      # (scores() reads the calibrated U a)
+            tr._set_shift(stepped._shift)
     return tr, {
         "q": np.array(qs),
         "measured": np.array(measured),
         "measured_idx": np.asarray(measured_idx),
         "measured_info": np.array(info),
         "actuations": np.array([r.actuations for r in res]),
-        "landmarks_px": np.array([r.landmarks_px for r in res]),
+        "landmarks_px": landmarks,
         "pose": np.array([r.pose for r in res]),
         "displacements": np.array([r.displacements for r in res]),
         "success": np.array([r.success for r in res]),
@@ -465,7 +466,7 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     truth_v = np.stack([cv2.remap(clip.field[i], (vpx[:, 0] - x0).astype(np.float32)[None],
                                   (vpx[:, 1] - y0).astype(np.float32)[None], cv2.INTER_LINEAR)[0]
                         for i in range(T)])
-    ua = (out["actuations"] @ np.asarray(tracker.rm.U).T).reshape(T, -1, 3)[:, :, :2] @ tracker.L.T
+    ua = (out["actuations"] @ np.asarray(tracker.muscle_responses).T).reshape(T, -1, 3)[:, :, :2] @ tracker.L.T
     # Interior vertices: seen by the camera, not on the mesh rim or the mouth seam, where the 2-D
     # image motion itself is ill-defined (silhouette, lips parting).
     seen = m.support > 1.0
@@ -496,7 +497,8 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
             e_out = ((est_v - truth_v)[:, mi[sel]] ** 2).sum(-1).sum(0)
             low = info_v <= np.quantile(info_v, 0.25)
             v_low_info_share = float(e_out[low].sum() / max(e_out.sum(), 1e-300))
-    Uv = np.einsum("ij,njk->nik", tracker.L, tracker.rm.U.reshape(-1, 3, tracker.rm.U.shape[1])[:, :2])[seen]
+    U_keys = np.asarray(tracker.muscle_responses)          # the shape keys (calibrated, if so)
+    Uv = np.einsum("ij,njk->nik", tracker.L, U_keys.reshape(-1, 3, U_keys.shape[1])[:, :2])[seen]
     Uv = Uv.reshape(-1, Uv.shape[-1])
     tv = truth_v[:, seen].reshape(T, -1).T
     span_res = Uv @ np.linalg.lstsq(Uv, tv, rcond=None)[0] - tv

@@ -688,3 +688,69 @@ def test_analyze_a_video_that_went_missing_changes_nothing(empty_scene, addon, t
     with pytest.raises(RuntimeError, match="no such file"):
         bpy.ops.facsplus.analyze()
     assert sio.scene_state() == before
+
+
+@pytest.mark.slow
+def test_calibrated_conversion_reproduces_its_landmarks_from_blend_npz_and_csv(
+        empty_scene, addon, tmp_path, monkeypatch):
+    """``accurate`` calibrates the face's insertions (``calibrate_insertions``): the command line's
+    .blend, its ``--result`` archive and its CSV with the JSON beside it all bake the calibrated
+    responses, so the landmark vertices land on the CSV's lm_* (0.5 px).  A CSV alone bakes the
+    model's own responses."""
+    import json
+    import shutil
+
+    import bpy
+    import cv2
+
+    from solver import pipeline
+    from solver.landmarks import LandmarkSet, save_landmarks
+    from solver.outputs import read_csv
+    from solver.placement import fit_face
+    from solver.roundtrip import ASTRONAUT_LANDMARKS, astronaut_frame, make_clip, perturbed_face
+
+    sio = scene_io(addon)
+    ref = astronaut_frame()
+    size = (ref.shape[1], ref.shape[0])
+    gm, gph = perturbed_face(1.2)
+    clip = make_clip("smile", ref, gm, fit_face(gm, ASTRONAUT_LANDMARKS, size), gph, FPS, frames=24,
+                     seed=3, workdir=tmp_path)
+    video = media.write_clip(tmp_path / "smile.mp4", [cv2.cvtColor(f, cv2.COLOR_GRAY2BGR) for f in clip.frames],
+                             FPS)
+    save_landmarks(tmp_path / "lm.json", LandmarkSet(0, size, dict(ASTRONAUT_LANDMARKS)))
+    monkeypatch.setenv("FACSPLUS_QUALITY", "accurate")
+    outs = {k: tmp_path / f"take.{k}" for k in ("blend", "csv", "json", "npz")}
+    code = addon.cli.main(["convert", str(video), "--landmarks", str(tmp_path / "lm.json"), "--quiet",
+                           "--out", str(outs["blend"]), "--csv", str(outs["csv"]),
+                           "--json", str(outs["json"]), "--result", str(outs["npz"])])
+    assert code == 0
+    shift = json.loads(outs["json"].read_text())["parameters"]["insertion_shift"]
+    assert max(abs(v) for xy in shift.values() for v in xy) > 0.005, shift
+    cols = read_csv(outs["csv"])
+    rows = np.linspace(0, len(cols["frame"]) - 1, 5).round().astype(int)
+
+    def check(kind):
+        scene = bpy.context.scene
+        face = sio.face_object(scene)
+        for row in rows:
+            scene.frame_set(int(cols["frame"][row]) + 1)
+            got = sio.evaluated_landmarks_px(scene, face)
+            want = np.array([[cols[f"lm_{n}_x"][row], cols[f"lm_{n}_y"][row]] for n in LANDMARK_NAMES])
+            assert np.abs(got - want).max() < 0.5, (kind, row, np.abs(got - want).max())
+
+    bpy.context.preferences.filepaths.use_scripts_auto_execute = False
+    bpy.ops.wm.open_mainfile(filepath=str(outs["blend"]))
+    check("blend")
+    for kind in ("npz", "csv"):
+        bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+        bpy.ops.facsplus.import_video(filepath=str(video))
+        assert bpy.ops.facsplus.load_result(filepath=str(outs[kind])) == {'FINISHED'}, kind
+        check(kind)
+    alone = tmp_path / "alone" / "take.csv"
+    alone.parent.mkdir()
+    shutil.copy(outs["csv"], alone)
+    loaded = pipeline.load_result(alone)
+    assert loaded.muscle_responses is None and loaded.responses is loaded.physics.U
+    with_json = pipeline.load_result(outs["csv"])
+    np.testing.assert_allclose(with_json.muscle_responses, pipeline.load_result(outs["npz"]).muscle_responses,
+                               atol=1e-4)      # mm (the JSON rounds the shifts to 6 decimals)

@@ -158,3 +158,49 @@ def test_generator_inverts_a_strong_stretch_exactly():
                              cv2.INTER_LINEAR)
     d = cv2.remap(field, p_fp[..., 0].astype(np.float32), p_fp[..., 1].astype(np.float32), cv2.INTER_LINEAR)
     assert np.hypot(*(p_fp + d - q).transpose(2, 0, 1)).max() > 1.0
+
+
+@pytest.mark.slow
+def test_insertion_calibration_finds_the_moved_insertions(perturbed, tmp_path):
+    """``calibrate_insertions`` (the ``accurate`` preset): on a smile made by the perturbed face,
+    the calibrated shifts of the active zygomatic majors point where the generator moved them
+    (on these 25 frames the prior shrinks their length to a sixth), and the landmarks come closer
+    to the truth.  Every frame's
+    reported landmarks are those of the final calibrated responses (the shape keys) — as the
+    .blend shows them."""
+    import copy
+
+    from solver.actuators import ACTUATOR_INDEX
+    from solver.facemodel import FaceShape
+    from solver.muscles import muscle_length
+    from solver.pipeline import QUALITY_PRESETS
+    from solver.pose import Pose
+    from solver.roundtrip import insertion_offsets
+
+    model, physics, ref, placement, gm, gph, gpl = perturbed
+    clip = make_clip("smile", ref, gm, gpl, gph, 30.0, frames=26, seed=3, workdir=tmp_path)
+    runs = {}
+    for on in (False, True):
+        opts = copy.deepcopy(QUALITY_PRESETS["accurate"])
+        opts["calibrate_insertions"] = on
+        tracker, out = analyse(clip, model, physics, placement, 30.0, **opts)
+        runs[on] = (tracker, out, scores(clip, out, tracker))
+    tracker, out, cal = runs[True]
+    plain = runs[False][2]
+    assert runs[False][0].insertion_shift is None
+    fine = generic_face(FaceShape(density=1.2))
+    truth = insertion_offsets(fine, seed=1, insertion_shift=0.1)
+    for name in ("zygomatic_major_l", "zygomatic_major_r"):
+        mu = fine.muscles[ACTUATOR_INDEX[name]]
+        t = truth[name] / muscle_length(mu)
+        e = tracker.insertion_shift[ACTUATOR_INDEX[name]]
+        assert t @ e / (np.linalg.norm(t) * np.linalg.norm(e)) > 0.8, (name, t, e)
+        assert 0.1 * np.linalg.norm(t) < np.linalg.norm(e) <= 0.1 + 1e-12, (name, t, e)
+    assert cal["lm_rms"] < plain["lm_rms"], (plain["lm_rms"], cal["lm_rms"])
+    U = tracker.muscle_responses
+    assert not np.allclose(U, physics.U)
+    for t in (5, 13, 25):
+        d = (U @ out["actuations"][t]).reshape(-1, 3)[tracker.lm_idx, :2] @ tracker.L.T
+        want = Pose(*out["pose"][t], center=tracker.pose0.center).apply(
+            tracker.mapping.vertex_px[tracker.lm_idx] + d)
+        np.testing.assert_allclose(out["landmarks_px"][t], want, atol=1e-6)
