@@ -195,7 +195,8 @@ def main(argv=None) -> int:
         "*Ψq̂ lm*, *Ψq̂ v* = landmark and vertex RMS of the Kalman estimate itself (modal "
         "basis) instead of the shape keys `U a`; *exact-fit leak* = the largest inactive group of the best "
         "bounded fit of the 36 shape keys to the true apex motion (no flow, no noise) — the identifiability "
-        "limit of the muscle set (the shape keys as analysed: calibrated, if so); what limits *vertices*: *measured* = the flow's own last-pass vertex motion "
+        "limit of the muscle set (the shape keys as analysed: calibrated, if so); what limits *vertices*: "
+        "*measured* = the flow's own last-pass vertex motion "
         "(mapped by 𝓜) at the same vertices; *span floor* = the best per-frame fit of the 36 shape keys to "
         "the true motion, with any actuations / with actuations in the feed-forward's bounds (no "
         "estimate `U a` can do better).",

@@ -1013,7 +1013,8 @@ class FaceTracker:
         rows = (3 * mi[:, None] + np.arange(2)[None]).ravel()
         dU = self._dU[rows].reshape(len(mi), 2, 2 * N_ACTUATORS)
         for t, (a, sh) in enumerate(zip(actuations, shifts)):
-            ds = (np.asarray(sh, dtype=np.float64).T.ravel() - self._shift) * np.tile(np.asarray(a, np.float64), 2)
+            a2 = np.tile(np.asarray(a, dtype=np.float64), 2)
+            ds = (np.asarray(sh, dtype=np.float64).T.ravel() - self._shift) * a2
             out[t] += (dU @ ds).astype(np.float32)
         return out
 

@@ -74,9 +74,9 @@ class QualityError(ValueError):
 #: the smile 0.257 → 0.237; crosstalk: the left-only smile's buccinator 0.17 → 0.08, the
 #: combination's 0.15 → 0.08, the smile's 0.20 → 0.16 (three seeds: 11 → 10 goals missed).  The
 #: calibrated shifts point where the generator moved the active insertions (cosine ≥ 0.9 for 15
-#: of the 20 active linear muscles of four cases).  Real clip: the mouth corners 3.56 → 2.50 px from a Lucas–Kanade track on average
-#: (95th percentile 5.55 → 6.02).  Not in ``fast``: about 3 ms a frame, which its 60 frames/s goal
-#: has no room for.
+#: of the 20 active linear muscles of four cases).  Real clip: the mouth corners 3.56 → 2.50 px
+#: from a Lucas–Kanade track on average (95th percentile 5.55 → 6.02).  Not in ``fast``: about
+#: 3 ms a frame, which its 60 frames/s goal has no room for.
 QUALITY_PRESETS = {
     "accurate": {"iterations": 2, "max_face_px": 320.0, "warp_iterations": 6, "residual_pass": True,
                  "calibrate_insertions": True,
@@ -504,7 +504,7 @@ def metadata(result: ConversionResult, *, facsplus_version: str, blender_version
 
 def calibrated_responses(model, physics, shift) -> np.ndarray:
     """(3n, 36) the static responses ``U + ∂U/∂s · s`` of insertions shifted by ``shift`` (36, 2)
-    (as :meth:`solver.estimation.FaceTracker.responses_for`)."""
+    (those :attr:`solver.estimation.FaceTracker.muscle_responses` ends a conversion with)."""
     from .physics import insertion_derivatives
     dU = insertion_derivatives(model, physics)                      # (3n, 36, 2)
     return np.asarray(physics.U) + (dU * np.asarray(shift, dtype=np.float64)[None]).sum(-1)
@@ -579,7 +579,8 @@ def load_result(path, image_size=None) -> ConversionResult:
                     raise ResultFileError(f"{os.path.basename(path)} was made with another face model "
                                           f"(model_hash {str(meta.get('model_hash'))[:12]}...)")
                 placement = _placement_from_arrays(z, n)
-                shift = np.asarray(z["insertion_shift"], dtype=np.float64) if "insertion_shift" in z.files else None
+                shift = (np.asarray(z["insertion_shift"], dtype=np.float64)
+                         if "insertion_shift" in z.files else None)
                 if shift is not None and shift.shape != (N_ACTUATORS, 2):
                     raise ResultFileError(f"{os.path.basename(path)}: insertion_shift has shape {shift.shape}")
         except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:

@@ -715,8 +715,8 @@ def test_calibrated_conversion_reproduces_its_landmarks_from_blend_npz_and_csv(
     gm, gph = perturbed_face(1.2)
     clip = make_clip("smile", ref, gm, fit_face(gm, ASTRONAUT_LANDMARKS, size), gph, FPS, frames=24,
                      seed=3, workdir=tmp_path)
-    video = media.write_clip(tmp_path / "smile.mp4", [cv2.cvtColor(f, cv2.COLOR_GRAY2BGR) for f in clip.frames],
-                             FPS)
+    video = media.write_clip(tmp_path / "smile.mp4",
+                             [cv2.cvtColor(f, cv2.COLOR_GRAY2BGR) for f in clip.frames], FPS)
     save_landmarks(tmp_path / "lm.json", LandmarkSet(0, size, dict(ASTRONAUT_LANDMARKS)))
     monkeypatch.setenv("FACSPLUS_QUALITY", "accurate")
     outs = {k: tmp_path / f"take.{k}" for k in ("blend", "csv", "json", "npz")}
