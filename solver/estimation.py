@@ -980,6 +980,16 @@ class FaceTracker:
         the model's, moved by the calibrated insertion shifts."""
         return self._U
 
+    def _recalibration(self, vertices, actuations, shifts) -> np.ndarray:
+        """(T, len(vertices), 2) mm: how much the final calibration's ``U a`` (x, y) differs at
+        ``vertices`` from each frame's, which used the insertion shifts of its time (``shifts``,
+        (T, 36, 2))."""
+        rows = (3 * np.asarray(vertices)[:, None] + np.arange(2)[None]).ravel()
+        dU = self._dU[rows].reshape(len(vertices), 2, 2 * N_ACTUATORS)            # mm per unit shift
+        then = np.asarray(shifts, dtype=np.float64).transpose(0, 2, 1).reshape(len(shifts), -1)
+        ds = (self._shift[None] - then) * np.tile(np.asarray(actuations, dtype=np.float64), 2)
+        return np.einsum("vck,tk->tvc", dU, ds)
+
     def recalibrated_landmarks(self, landmarks_px, actuations, poses, shifts, scale: float = 1.0):
         """(T, 14, 2) ``landmarks_px`` (reported frame by frame, each with the insertion shifts
         of its time, ``shifts`` (T, 36, 2)) moved to those of the final calibration
@@ -992,14 +1002,9 @@ class FaceTracker:
         out = np.array(landmarks_px, dtype=np.float64, copy=True)
         if self._dU is None:
             return out
-        rows = (3 * self.lm_idx[:, None] + np.arange(2)[None]).ravel()            # x, y of each landmark
-        dU = self._dU[rows].reshape(len(self.lm_idx), 2, 2 * N_ACTUATORS)          # mm per unit shift
-        final = self._shift
-        for t, (a, p, sh) in enumerate(zip(actuations, poses, shifts)):
-            sh = np.asarray(sh, dtype=np.float64)
-            ds = (final - sh.T.ravel()) * np.tile(np.asarray(a, dtype=np.float64), 2)
-            d_px = (dU @ ds) @ self.L.T                                            # placement px
-            out[t] += scale * d_px @ Pose(*p).matrix.T
+        d_px = self._recalibration(self.lm_idx, actuations, shifts) @ self.L.T          # placement px
+        for t, p in enumerate(poses):
+            out[t] += scale * d_px[t] @ Pose(*p).matrix.T
         return out
 
     def recalibrated_residual(self, residual_mm, actuations, shifts):
@@ -1007,21 +1012,15 @@ class FaceTracker:
         shape keys of its time) against the final calibration's: ``U a`` plus it stays the
         displacement each frame reported at the measured vertices."""
         out = np.array(residual_mm, dtype=np.float32, copy=True)
-        if self._dU is None:
-            return out
-        mi = self.meas_idx
-        rows = (3 * mi[:, None] + np.arange(2)[None]).ravel()
-        dU = self._dU[rows].reshape(len(mi), 2, 2 * N_ACTUATORS)
-        for t, (a, sh) in enumerate(zip(actuations, shifts)):
-            a2 = np.tile(np.asarray(a, dtype=np.float64), 2)
-            ds = (np.asarray(sh, dtype=np.float64).T.ravel() - self._shift) * a2
-            out[t] += (dU @ ds).astype(np.float32)
+        if self._dU is not None:
+            out -= self._recalibration(self.meas_idx, actuations, shifts).astype(np.float32)
         return out
 
     def _set_shift(self, shift: np.ndarray) -> None:
+        from .physics import calibrated_responses
         self._shift = shift
         sx, sy = shift[:N_ACTUATORS], shift[N_ACTUATORS:]
-        self._U = self._U0 + self._dU[:, :N_ACTUATORS] * sx + self._dU[:, N_ACTUATORS:] * sy
+        self._U = calibrated_responses(self.model, self.physics, self.insertion_shift)
         self.U_xy = self._U[self._allrows]
         self.est.set_feedforward_responses(
             self.rm.S + self._dS[:, :N_ACTUATORS] * sx + self._dS[:, N_ACTUATORS:] * sy)

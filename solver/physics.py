@@ -380,6 +380,14 @@ def insertion_derivatives(model, physics: FacePhysics, *, step: float = muscles.
     return _INSERTION_MEMO[key]
 
 
+def calibrated_responses(model, physics: FacePhysics, shift) -> np.ndarray:
+    """(3n, 36) mm per unit actuation: ``U + ∂U/∂s · s``, the static responses with each linear
+    muscle's insertion shifted by ``shift`` (36, 2; fractions of its length in x, y) to first order
+    (``TrackerOptions.calibrate_insertions``)."""
+    dU = insertion_derivatives(model, physics)                      # (3n, 36, 2)
+    return np.asarray(physics.U) + np.einsum("nmk,mk->nm", dU, np.asarray(shift, dtype=np.float64))
+
+
 def clear_memory_cache() -> None:
     """Forget in-process results (the disk cache stays)."""
     _INSERTION_MEMO.clear()

@@ -502,14 +502,6 @@ def metadata(result: ConversionResult, *, facsplus_version: str, blender_version
     }
 
 
-def calibrated_responses(model, physics, shift) -> np.ndarray:
-    """(3n, 36) the static responses ``U + ∂U/∂s · s`` of insertions shifted by ``shift`` (36, 2)
-    (those :attr:`solver.estimation.FaceTracker.muscle_responses` ends a conversion with)."""
-    from .physics import insertion_derivatives
-    dU = insertion_derivatives(model, physics)                      # (3n, 36, 2)
-    return np.asarray(physics.U) + (dU * np.asarray(shift, dtype=np.float64)[None]).sum(-1)
-
-
 def _sidecar_insertion_shift(csv_path: str, model) -> np.ndarray | None:
     """(36, 2) the insertion shifts in the JSON beside a CSV (same stem, as ``convert`` names its
     outputs), when it is this face model's; None otherwise (the model's own responses)."""
@@ -561,7 +553,7 @@ def load_result(path, image_size=None) -> ConversionResult:
 
     from .facemodel import generic_face
     from .outputs import RESULT_ARRAYS, read_csv
-    from .physics import face_physics
+    from .physics import calibrated_responses, face_physics
     from .placement import fit_face
 
     path = os.fspath(path)
@@ -591,7 +583,7 @@ def load_result(path, image_size=None) -> ConversionResult:
         physics = face_physics(model)
         responses = None
         if shift is not None:
-            responses = calibrated_responses(model, physics, shift)
+            responses = calibrated_responses(model, physics, shift)  # (the .npz's shape keys)
         return ConversionResult(video=VideoInfo(**meta["video"]), placement=placement, model=model,
                                 physics=physics, landmarks=landmarks,
                                 clipped_actuations=int(meta.get("clipped_actuations", 0)),

@@ -431,6 +431,8 @@ def analyse(clip: Clip, model, physics, placement, fps: float, *, max_face_px=No
         "displacements": np.array([r.displacements for r in res]),
         "success": np.array([r.success for r in res]),
         "confidence": np.array([r.confidence for r in res]),
+        # (T, 36, 2) the insertion shifts each frame was reported with (calibrate_insertions)
+        "insertion_shift": None if res[0].insertion_shift is None else np.array([r.insertion_shift for r in res]),
     }
 
 

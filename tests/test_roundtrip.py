@@ -173,6 +173,7 @@ def test_insertion_calibration_finds_the_moved_insertions(perturbed, tmp_path):
     from solver.actuators import ACTUATOR_INDEX
     from solver.facemodel import FaceShape
     from solver.muscles import muscle_length
+    from solver.physics import calibrated_responses
     from solver.pipeline import QUALITY_PRESETS
     from solver.pose import Pose
     from solver.roundtrip import insertion_offsets
@@ -204,3 +205,12 @@ def test_insertion_calibration_finds_the_moved_insertions(perturbed, tmp_path):
         want = Pose(*out["pose"][t], center=tracker.pose0.center).apply(
             tracker.mapping.vertex_px[tracker.lm_idx] + d)
         np.testing.assert_allclose(out["landmarks_px"][t], want, atol=1e-6)
+    # A conversion keeps each frame's residual against the final keys: with them it adds up to the
+    # displacements the frame reported (its keys rebuilt from its shifts).
+    mi, a, shifts = tracker.meas_idx, out["actuations"], out["insertion_shift"]
+    reported = out["displacements"][:, mi, :2]
+    then = np.stack([(calibrated_responses(model, physics, shifts[t]) @ a[t]).reshape(-1, 3)[mi, :2]
+                     for t in range(len(a))])
+    residual = tracker.recalibrated_residual(reported - then, a, shifts)
+    final = (a @ U.T).reshape(len(a), -1, 3)[:, mi, :2]
+    np.testing.assert_allclose(residual + final, reported, atol=1e-4)
