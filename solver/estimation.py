@@ -357,8 +357,7 @@ class ModalEstimator:
         S = model.S
         self.Wd, self.n_visible = Wd, len(xy_rows)
         self.Pxy = Pxy
-        N0 = S.T @ Wd @ S
-        self._set_normal_equations(S)
+        N0 = self._set_normal_equations(S)
         N = self.N
         # Sparsity weights (feedforward): each muscle's visible static response norm ‖Ψ_xy S_i‖
         # (mm per unit actuation), or their mean for a prior uniform in actuation.
@@ -398,8 +397,9 @@ class ModalEstimator:
         self.reset()
 
     # -- state ------------------------------------------------------------------------------------
-    def _set_normal_equations(self, S: np.ndarray) -> None:
-        """The feed-forward's normal equations for the static responses ``S`` (k × 36)."""
+    def _set_normal_equations(self, S: np.ndarray) -> np.ndarray:
+        """The feed-forward's normal equations for the static responses ``S`` (k × 36); returns
+        their unridged ``Sᵀ Wd S``."""
         o, Wd = self.o, self.Wd
         N0 = S.T @ Wd @ S
         N = N0 + o.ridge * np.trace(N0) / len(N0) * np.eye(len(N0))
@@ -412,13 +412,13 @@ class ModalEstimator:
             n_a = len(N)
             self._N_split = np.block([[N, -N], [-N, N]]) + (
                 max(o.ridge, 1e-9) * np.trace(N0) / n_a * np.eye(2 * n_a))
+        return N0
 
-    def set_feedforward_responses(self, S: np.ndarray | None) -> None:
+    def set_feedforward_responses(self, S: np.ndarray) -> None:
         """The static responses (k × 36) the feed-forward fits to the estimate: a face's own
-        (``FaceTracker``'s insertion calibration), or ``None`` for the model's.  The sparsity
-        prior's threshold and weights, and the regulator's reference, stay the model's."""
-        S = self.model.S if S is None else np.asarray(S, dtype=np.float64)
-        self._set_normal_equations(S)
+        (``FaceTracker``'s insertion calibration).  The sparsity prior's threshold and weights,
+        and the regulator's reference, stay the model's."""
+        self._set_normal_equations(np.asarray(S, dtype=np.float64))
 
     def reset(self):
         k = self.model.k
