@@ -247,27 +247,35 @@ def test_a_relaxed_muscle_is_recovered_under_the_prior_on_its_magnitude(model):
 
 def test_parts_of_one_muscle_share_their_prior(model):
     """``sparsity_groups``: a part of an active muscle is recruited on less evidence; share 0 is the
-    per-part prior; exact static responses are still recovered exactly; bad names are errors."""
+    per-part prior; exact static responses are still recovered exactly; bad names are errors.
+
+    Eight noise draws: on each, the shared prior recruits the small part more; on average it comes
+    closer to the truth (one draw alone can overshoot: the modal basis, and so the noise's effect,
+    differs slightly between machines' eigensolvers)."""
     from solver.actuators import ACTUATOR_INDEX, MUSCLE_PARTS
-    rng = np.random.default_rng(14)
     orb, pal = ACTUATOR_INDEX["orbicularis_oculi_orbital_l"], ACTUATOR_INDEX["orbicularis_oculi_palpebral_l"]
     a_true = np.zeros(36)
     a_true[[orb, pal]] = [0.6, 0.05]
     q_true = model.S @ a_true
-    per_part = ModalEstimator(model, 1 / 30)
-    shared = ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity_groups=MUSCLE_PARTS))
-    none = ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity_groups=MUSCLE_PARTS,
-                                                                 sparsity_group_share=0.0))
-    d = rng.normal(size=model.k)
-    q = q_true + d * 0.05 * np.sqrt((q_true @ shared.Wd @ q_true) / (d @ shared.Wd @ d))
-    for est in (per_part, shared, none):
-        for _ in range(5):
-            a = est.feedforward(q)
-        est.a_ff = a
-    assert np.allclose(none.a_ff, per_part.a_ff)
-    # (measured: palpebral 0.038 with a prior per part, 0.047 shared; truth 0.05)
-    assert shared.a_ff[pal] > per_part.a_ff[pal] + 0.005, (shared.a_ff[pal], per_part.a_ff[pal])
-    assert abs(shared.a_ff[pal] - 0.05) < abs(per_part.a_ff[pal] - 0.05)
+    errors = {"per_part": [], "shared": []}
+    for seed in range(14, 22):
+        rng = np.random.default_rng(seed)
+        per_part = ModalEstimator(model, 1 / 30)
+        shared = ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity_groups=MUSCLE_PARTS))
+        none = ModalEstimator(model, 1 / 30, options=EstimatorOptions(sparsity_groups=MUSCLE_PARTS,
+                                                                     sparsity_group_share=0.0))
+        d = rng.normal(size=model.k)
+        q = q_true + d * 0.05 * np.sqrt((q_true @ shared.Wd @ q_true) / (d @ shared.Wd @ d))
+        for est in (per_part, shared, none):
+            for _ in range(5):
+                a = est.feedforward(q)
+            est.a_ff = a
+        assert np.allclose(none.a_ff, per_part.a_ff)
+        # (measured over these draws: palpebral 0.000–0.047 with a prior per part, 0.020–0.055 shared)
+        assert shared.a_ff[pal] > per_part.a_ff[pal] + 0.005, (seed, shared.a_ff[pal], per_part.a_ff[pal])
+        errors["per_part"].append(abs(per_part.a_ff[pal] - 0.05))
+        errors["shared"].append(abs(shared.a_ff[pal] - 0.05))
+    assert np.mean(errors["shared"]) < 0.7 * np.mean(errors["per_part"]), errors
     a_star = rng.uniform(0.0, 1.2, 36)
     shared.reset()
     assert np.allclose(shared.feedforward(model.S @ a_star), a_star, atol=0.02 * a_star.max())
