@@ -824,12 +824,16 @@ class TrackerOptions:
     # the feed-forward, the landmarks and the displacements use the calibrated responses
     # U + ∂U/∂s · s, which are also the shape keys of the .blend (ConversionResult.muscle_responses).
     calibrate_insertions: bool = False
-    insertion_prior: float = 0.05       # s.d. of the prior on each shift (fraction of the length)
+    # Round trip (accurate, perturbed, three noise/head-motion seeds; misses of all goals 9 → 5,
+    # every crosstalk goal met on all three): prior s.d. 0.1 and deflation 100 against the former
+    # 0.05 / 300 (6 misses: the left-only smile's buccinator on two seeds) — the two together set
+    # how far the data may move a shift, and 0.05 / 30 measured the same as 0.1 / 100.
+    insertion_prior: float = 0.1        # s.d. of the prior on each shift (fraction of the length)
     insertion_limit: float = 0.1        # |shift| at most this (the first-order model's reach)
     # The measurement's information is divided by this before it meets the prior: flow errors are
     # correlated over the flow's windows and biased over frames, so a frame's ~1000 vertices carry
     # far fewer independent constraints than their count.
-    insertion_deflation: float = 300.0
+    insertion_deflation: float = 100.0
     iterations: int = 2                 # at most this many analysis-by-synthesis passes per frame
     iteration_tol_px: float = 0.1       # ... stopping when a pass moves the estimate less (RMS px)
     # The head pose the first pass starts from: the last pose advanced by its last frame-to-frame
@@ -1033,7 +1037,11 @@ class FaceTracker:
         With the actuations ``a`` held, the measured vertex motion ``y`` (placement px, the
         information ``Λm⁻¹`` of the flow mapped by 𝓜, robust weights) is modelled as
         ``(U + ∂U/∂s · s) a``: linear in s, with columns ``∂U_i/∂s · a_i``.  Normal equations are
-        summed over the frames; the posterior mean under the prior ``s ~ N(0, insertion_prior²)``
+        summed over the frames — each frame's residual is against the responses calibrated so far,
+        so its columns times the current shift are added back: the equations stay in the shift from
+        the generic face's insertions, whose fixed point is the true shift (without that term
+        the frames after the first would pull the estimate to half of it); the posterior mean under
+        the prior ``s ~ N(0, insertion_prior²)``
         (measurement information divided by ``insertion_deflation``) is clipped to
         ±``insertion_limit``.  A muscle relaxing (a < 0) adds nothing: its insertion barely moves.
         """
@@ -1051,8 +1059,9 @@ class FaceTracker:
         g0, g1 = self._dU_meas_px[:, 0] * act, self._dU_meas_px[:, 1] * act          # (v, m) px
         h0 = i11[:, None] * g0 + i12[:, None] * g1                                  # Λm⁻¹ G
         h1 = i12[:, None] * g0 + i22[:, None] * g1
-        self._shift_info += g0.T @ h0 + g1.T @ h1
-        self._shift_rhs += h0.T @ r[:, 0] + h1.T @ r[:, 1]
+        info = g0.T @ h0 + g1.T @ h1
+        self._shift_info += info
+        self._shift_rhs += h0.T @ r[:, 0] + h1.T @ r[:, 1] + info @ self._shift[cols]
         A = self._shift_info / o.insertion_deflation + np.eye(len(cols)) / o.insertion_prior ** 2
         shift = np.zeros(2 * N_ACTUATORS)
         shift[cols] = np.clip(np.linalg.solve(A, self._shift_rhs / o.insertion_deflation),

@@ -379,3 +379,32 @@ def test_working_scale_reports_in_video_pixels(scene):
     assert np.sqrt(((r.landmarks_px - moved) ** 2).sum(1).mean()) < 1.0
     with pytest.raises(EstimationError):
         ws.frame(big[:-4])
+
+
+def test_insertion_calibration_converges_to_the_shift_that_made_the_motion(scene):
+    """``calibrate_insertions``: frames whose measured motion is exactly the responses of moved
+    insertions, ``(U + ∂U/∂s · s*) a``, calibrate the shifts to ``s*`` and keep them there frame
+    after frame — each frame's residual is against the responses calibrated so far, so the
+    normal equations must add back what the current shift already explains (without it the
+    estimate falls to s*/N after N such frames).  The prior is made negligible here."""
+    from solver.actuators import ACTUATOR_INDEX, N_ACTUATORS
+    from solver.physics import calibrated_responses
+    model, physics, placement, ref = scene
+    tr = FaceTracker(model, physics, placement, ref, 30.0, calibrate_insertions=True,
+                     insertion_prior=10.0, insertion_deflation=1.0)
+    a = np.zeros(N_ACTUATORS)
+    true_shift = np.zeros((N_ACTUATORS, 2))
+    for name, act, shift in (("zygomatic_major_l", 1.0, (-0.06, 0.02)),
+                             ("zygomatic_major_r", 0.8, (0.04, 0.05)),
+                             ("frontalis_medial_l", 0.6, (0.0, -0.05))):
+        a[ACTUATOR_INDEX[name]] = act
+        true_shift[ACTUATOR_INDEX[name]] = shift
+    U = calibrated_responses(model, physics, true_shift)
+    mi = tr.meas_idx
+    tr.last_measurement = (U @ a).reshape(-1, 3)[mi, :2] @ tr.L.T
+    ones = np.ones(len(mi))
+    tr._last_info_px, tr._last_robust = (ones, 0.0 * ones, ones), None
+    for frame in range(6):
+        tr._update_insertion_shift(a)
+        np.testing.assert_allclose(tr.insertion_shift, true_shift, atol=2e-3, err_msg=f"frame {frame}")
+    np.testing.assert_allclose(tr.muscle_responses @ a, U @ a, atol=1e-3)

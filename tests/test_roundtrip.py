@@ -163,8 +163,10 @@ def test_generator_inverts_a_strong_stretch_exactly():
 @pytest.mark.slow
 def test_insertion_calibration_finds_the_moved_insertions(perturbed, tmp_path):
     """``calibrate_insertions`` (the ``accurate`` preset): on a smile made by the perturbed face,
-    the calibrated shifts of the active zygomatic majors point where the generator moved them
-    (on these 25 frames the prior shrinks their length to a sixth), and the landmarks come closer
+    the calibrated shifts of the active zygomatic majors point where the generator moved them and
+    go at least half of the way (measured: cosines 0.97 / 0.95, three quarters and four fifths of
+    the length; a sixth before the normal equations were in the shift from the generic
+    insertions, ``FaceTracker._update_insertion_shift``), and the landmarks come closer
     to the truth.  Every frame's
     reported landmarks are those of the final calibrated responses (the shape keys) — as the
     .blend shows them."""
@@ -195,8 +197,8 @@ def test_insertion_calibration_finds_the_moved_insertions(perturbed, tmp_path):
         mu = fine.muscles[ACTUATOR_INDEX[name]]
         t = truth[name] / muscle_length(mu)
         e = tracker.insertion_shift[ACTUATOR_INDEX[name]]
-        assert t @ e / (np.linalg.norm(t) * np.linalg.norm(e)) > 0.8, (name, t, e)
-        assert 0.1 * np.linalg.norm(t) < np.linalg.norm(e) <= 0.1 + 1e-12, (name, t, e)
+        assert t @ e / (np.linalg.norm(t) * np.linalg.norm(e)) > 0.9, (name, t, e)
+        assert 0.5 * np.linalg.norm(t) < np.linalg.norm(e) <= 0.1 + 1e-12, (name, t, e)
     assert cal["lm_rms"] < plain["lm_rms"], (plain["lm_rms"], cal["lm_rms"])
     U = tracker.muscle_responses
     assert not np.allclose(U, physics.U)
