@@ -276,7 +276,7 @@ def test_parts_of_one_muscle_share_their_prior(model):
         errors["per_part"].append(abs(per_part.a_ff[pal] - 0.05))
         errors["shared"].append(abs(shared.a_ff[pal] - 0.05))
     assert np.mean(errors["shared"]) < 0.7 * np.mean(errors["per_part"]), errors
-    a_star = rng.uniform(0.0, 1.2, 36)
+    a_star = np.random.default_rng(14).uniform(0.0, 1.2, 36)
     shared.reset()
     assert np.allclose(shared.feedforward(model.S @ a_star), a_star, atol=0.02 * a_star.max())
     with pytest.raises(EstimationError, match="no actuator"):
