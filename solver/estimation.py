@@ -824,10 +824,11 @@ class TrackerOptions:
     # the feed-forward, the landmarks and the displacements use the calibrated responses
     # U + ∂U/∂s · s, which are also the shape keys of the .blend (ConversionResult.muscle_responses).
     calibrate_insertions: bool = False
-    # Round trip (accurate, perturbed, three noise/head-motion seeds; misses of all goals 9 → 5,
-    # every crosstalk goal met on all three): prior s.d. 0.1 and deflation 100 against the former
-    # 0.05 / 300 (6 misses: the left-only smile's buccinator on two seeds) — the two together set
-    # how far the data may move a shift, and 0.05 / 30 measured the same as 0.1 / 100.
+    # Round trip (accurate, perturbed, three noise/head-motion seeds): prior s.d. 0.1 and deflation
+    # 100 miss 5 goals, every crosstalk goal met on all three; the former 0.05 / 300 missed 6 (the
+    # left-only smile's buccinator on two seeds), and 9 before _update_insertion_shift's equations
+    # were in the shift from the generic insertions.  The two together set how far the data may
+    # move a shift: 0.05 / 30 measured the same as 0.1 / 100.
     insertion_prior: float = 0.1        # s.d. of the prior on each shift (fraction of the length)
     insertion_limit: float = 0.1        # |shift| at most this (the first-order model's reach)
     # The measurement's information is divided by this before it meets the prior: flow errors are
