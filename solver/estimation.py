@@ -807,6 +807,12 @@ class TrackerOptions:
     # perturbed), frame → region: disgust 0.28 → 0.25, raise_brow 0.27 → 0.24, smile 0.24 → 0.23;
     # same model 0.09 → 0.10.
     residual_variance: str = "region"
+    # The share is also reported at the fixed nodes (the pose's): they hold no muscle response,
+    # but the skin over them can still slide — the procerus drags the skin over the nasal root,
+    # and where bone ends under a face is not where the generic face's fixed regions end.  Their
+    # prior is the rigid pose (U a = 0 there) with σu² from the free vertices' residual around
+    # them (the same region windows); the pose itself is still fitted to them as before.
+    residual_on_fixed: bool = True
     # One more analysis-by-synthesis pass for that share, after the control: the placement frame
     # warped by the displacements it would report (U a plus the share) and the flow from it measure
     # what is still left, so the share is taken of a measurement made around the observed motion,
@@ -910,6 +916,12 @@ class FaceTracker:
         self._region_sum = sp.csr_matrix((np.ones(len(v_region)), (v_region, np.arange(len(v_region)))),
                                          shape=(m.coarse_weights.shape[1], len(v_region)))
         self._region_spread = np.ascontiguousarray(m.coarse_weights[self.meas_idx])
+        # Where the displacements add the residual share: the measured vertices, then (with
+        # residual_on_fixed) the fixed nodes the pose is fitted to.
+        self._residual_fixed = self.fixed_idx if opts.residual_on_fixed else np.zeros(0, np.int64)
+        self.residual_idx = np.concatenate([self.meas_idx, self._residual_fixed])
+        self._fixed_spread = np.ascontiguousarray(m.coarse_weights[self._residual_fixed])
+        self._last_fixed = None           # (placement px (f, 2), Λm⁻¹ (a, b, c)) at those nodes
         rows = np.empty(2 * len(self.meas_idx), np.int64)
         rows[0::2], rows[1::2] = 3 * self.meas_idx, 3 * self.meas_idx + 1
         self.Cq = np.ascontiguousarray(self.rm.Phi[rows])
@@ -962,7 +974,7 @@ class FaceTracker:
         self._last_gray = None
         self._pose_step = None            # last frame-to-frame pose change (tx, ty, log s, roll)
         self._last_ok_pose = None
-        # (v, 2) mm at meas_idx: what the last frame's displacements add to U a
+        # (v, 2) mm at residual_idx: what the last frame's displacements add to U a
         # (residual_motion; None: nothing, the frame was not used or the option is off)
         self.residual_mm = None
         self._shift = np.zeros(2 * N_ACTUATORS)
@@ -1018,7 +1030,7 @@ class FaceTracker:
         displacement each frame reported at the measured vertices."""
         out = np.array(residual_mm, dtype=np.float32, copy=True)
         if self._dU is not None:
-            out -= self._recalibration(self.meas_idx, actuations, shifts).astype(np.float32)
+            out -= self._recalibration(self.residual_idx, actuations, shifts).astype(np.float32)
         return out
 
     def _set_shift(self, shift: np.ndarray) -> None:
@@ -1339,17 +1351,10 @@ class FaceTracker:
         y = (e_px @ self.L_inv.T).ravel()
         self.last_measurement = e_px          # (v, 2) placement px, for diagnostics
         Mlin = new_pose.matrix @ self.L                           # mm → frame px
-        Wi = Winfo[mi]
-        # Λm(t) = 𝓜 Λv(t) + σ_model² I: a floor for what no flow covariance knows about — the
-        # generic face's own error (shape, muscles) and the synthesis warp's interpolation.
-        # (Closed-form symmetric 2×2 inverses, (a, b, c) = [[a, b], [b, c]].)
-        a_, b_, c_ = Wi[:, 0], Wi[:, 1], Wi[:, 2]
-        if self.o.model_sigma_px > 0:
-            s2 = self.o.model_sigma_px ** 2
-            det = np.maximum(a_ * c_ - b_ * b_, 1e-24)
-            va, vb, vc = c_ / det + s2, -b_ / det, a_ / det + s2          # Λm = W⁻¹ + σ² I
-            det = va * vc - vb * vb
-            a_, b_, c_ = vc / det, -vb / det, va / det
+        a_, b_, c_ = self._with_model_floor(Winfo[mi])
+        fr = self._residual_fixed
+        self._last_fixed = None if not len(fr) else (
+            new_pose.inverse_apply(cur[fr]) - m.vertex_px[fr], self._with_model_floor(Winfo[fr]))
         # (A L)ᵀ Λm⁻¹ (A L) per vertex, A L = [[p, q], [r, t]].
         (p_, q_), (r_, t_) = Mlin
         W3 = np.stack([p_ * p_ * a_ + 2 * p_ * r_ * b_ + r_ * r_ * c_,
@@ -1363,6 +1368,20 @@ class FaceTracker:
         self._last_info_px = (a_, b_, c_)     # Λm⁻¹ per vertex (placement px⁻²), for residual_motion
         return {"y": y, "W3": W3, "Mlin": Mlin, "pose": new_pose, "photometric": photometric,
                 "info": info}
+
+    def _with_model_floor(self, info):
+        """(a, b, c) of Λm⁻¹ = (𝓜 Λv(t) + σ_model² I)⁻¹ from the mapped information ``info``
+        (v, 3): a floor for what no flow covariance knows about — the generic face's own error
+        (shape, muscles) and the synthesis warp's interpolation.  (Closed-form symmetric 2×2
+        inverses, (a, b, c) = [[a, b], [b, c]].)"""
+        a_, b_, c_ = info[:, 0], info[:, 1], info[:, 2]
+        if self.o.model_sigma_px > 0:
+            s2 = self.o.model_sigma_px ** 2
+            det = np.maximum(a_ * c_ - b_ * b_, 1e-24)
+            va, vb, vc = c_ / det + s2, -b_ / det, a_ / det + s2          # Λm = W⁻¹ + σ² I
+            det = va * vc - vb * vb
+            a_, b_, c_ = vc / det, -vb / det, va / det
+        return a_, b_, c_
 
     def step(self, gray, flow=None, cov=None) -> FrameResult:
         """Analyse the next frame (Figure 5-11: predict, measure through 𝓜, correct, control)."""
@@ -1450,21 +1469,22 @@ class FaceTracker:
         (``U a`` plus :meth:`residual_motion`'s share) at the frame's pose, for the share alone
         (the robust correction's weights are kept: a vertex it rejected stays rejected)."""
         disp = (self.U_xy @ a).reshape(-1, 2) @ self.L.T
-        disp[self.meas_idx] += self.residual_motion(a)
+        disp[self.residual_idx] += self.residual_motion(a)
         self._measure(g, disp, self.pose, fit_pose=False)
 
     def _measurement_state(self, restore=None):
         """The last measurement as :meth:`residual_motion` reads it (get, or set from ``restore``)."""
-        names = ("last_measurement", "last_measurement_info", "_last_info_px", "_last_robust")
+        names = ("last_measurement", "last_measurement_info", "_last_info_px", "_last_robust",
+                 "_last_fixed")
         if restore is None:
             return tuple(getattr(self, n, None) for n in names)
         for n, v in zip(names, restore):
             setattr(self, n, v)
 
     def residual_motion(self, a: np.ndarray) -> np.ndarray:
-        """(v, 2) placement px at the measured vertices: the posterior share of the last
-        measurement's vertex motion (§5.3's fine level, mapped by 𝓜) that the muscles' response
-        ``U a`` does not explain.
+        """(v, 2) placement px at :attr:`residual_idx` (the measured vertices, then the fixed
+        nodes): the posterior share of the last measurement's vertex motion (§5.3's fine level,
+        mapped by 𝓜) that the muscles' response ``U a`` does not explain.
 
         The generic face is not the face in the video, so its 36 static responses leave a residual
         ``r = y − U a`` that is partly the face's own motion and partly the flow's error.  Taking
@@ -1475,7 +1495,8 @@ class FaceTracker:
         component (robust-weighted) in the region windows around the vertex, weighted as §5.3's
         coarse level spreads the region motions (``residual_variance``): small where the muscles
         explain the motion (the generic face itself in a video), so the report stays ``U a``; as
-        large as the local mismatch otherwise.
+        large as the local mismatch otherwise.  At the fixed nodes (``residual_on_fixed``) the
+        prior is the pose alone and ``σu²`` the free vertices' around them.
         """
         mi = self.meas_idx
         disp = (self.U_xy @ a).reshape(-1, 2)[mi] @ self.L.T
@@ -1488,9 +1509,25 @@ class FaceTracker:
         else:
             C, R = self._region_spread, self._region_sum
             su2 = (C @ (R @ wr2)) / np.maximum(2.0 * (C @ (R @ w)), 1e-300)
+        share = self._posterior_share(r, su2, w, a_, b_, c_)
+        if self._last_fixed is None:
+            return np.concatenate([share, np.zeros((len(self._residual_fixed), 2))])
+        # The fixed nodes: prior U a = 0 (the pose), σu² from the free vertices' residual in the
+        # windows around them, the Huber weight the correction would give their residual.
+        rf, (fa, fb, fc) = self._last_fixed
+        if self.o.residual_variance == "frame":
+            su2_f = np.full(len(rf), su2[0] if len(su2) else 0.0)
+        else:
+            C = self._fixed_spread
+            su2_f = (C @ (R @ wr2)) / np.maximum(2.0 * (C @ (R @ w)), 1e-300)
+        wf = np.minimum(1.0, self.o.huber_px / np.maximum(np.hypot(rf[:, 0], rf[:, 1]), 1e-9))
+        return np.concatenate([share, self._posterior_share(rf, su2_f, wf, fa, fb, fc)])
+
+    @staticmethod
+    def _posterior_share(r, su2, w, a_, b_, c_):
+        """(v, 2) ``σu² (σu² I + Λm)⁻¹ r`` with ``Λm = (Λm⁻¹)⁻¹ / w`` (closed-form 2×2)."""
         if not (su2 > 0.0).any():
             return np.zeros_like(r)
-        # Λm = (Λm⁻¹)⁻¹ / w, then G = σu² (σu² I + Λm)⁻¹ applied to r (closed-form 2×2).
         det = np.maximum(a_ * c_ - b_ * b_, 1e-24)
         la, lb, lc = c_ / det / w + su2, -b_ / det / w, a_ / det / w + su2
         det = la * lc - lb * lb
@@ -1563,7 +1600,7 @@ class FaceTracker:
         # where the CSV says (issue 6); the displacements add the observed residual.
         lm = self.mapping.vertex_px[self.lm_idx] + disp[self.lm_idx, :2] @ self.L.T
         if self.residual_mm is not None:
-            disp[self.meas_idx, :2] += self.residual_mm
+            disp[self.residual_idx, :2] += self.residual_mm
         return FrameResult(actuations=np.array(a, dtype=np.float64),
                            modal=self.rm.to_modes @ self.est.x[:self.rm.k],
                            displacements=disp, landmarks_px=self.pose.apply(lm),

@@ -163,7 +163,8 @@ class ConversionResult:
     requested_end: int | None = None      # the range's last frame as asked for
     # (T, n, 3) mm as read from a result file; a conversion keeps only its residual (below)
     stored_displacements: np.ndarray | None = None
-    # What the tracker's displacements add to U a at its measured vertices (FaceTracker.residual_mm)
+    # What the tracker's displacements add to U a at its residual vertices (FaceTracker.residual_idx,
+    # .residual_mm)
     residual_vertices: np.ndarray | None = None      # (v,) vertex indices
     residual_mm: np.ndarray | None = None            # (T, v, 2) float16 mm
     # With the insertions calibrated to the face (TrackerOptions.calibrate_insertions): each linear
@@ -413,7 +414,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
             if tracker is None:
                 tracker = FaceTracker(model, physics, working.placement, gray, video.fps, **options)
                 if tracker.o.residual_motion:
-                    residual = np.zeros((n_total, len(tracker.meas_idx), 2), np.float16)
+                    residual = np.zeros((n_total, len(tracker.residual_idx), 2), np.float16)
                 if tracker.insertion_shift is not None:
                     shifts = np.zeros((n_total, N_ACTUATORS, 2), np.float32)
                 result = None
@@ -471,7 +472,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
         placement=placement, model=model, physics=physics, landmarks=landmarks, timings=timings,
         auto_placed=auto, clipped_actuations=int(getattr(tracker, "clipped_count", 0)), quality=quality,
         requested_end=int(end),
-        residual_vertices=None if residual is None else tracker.meas_idx.copy(),
+        residual_vertices=None if residual is None else tracker.residual_idx.copy(),
         residual_mm=None if residual is None else residual[sl],
         insertion_shift=shift, muscle_responses=responses)
 

@@ -43,16 +43,19 @@ def test_contract_shapes_and_neutral_frame(scene):
     assert r.actuations.shape == (36,) and r.modal.shape == (physics.modes.shape[1],)
     assert r.displacements.shape == (len(model.vertices), 3) and r.landmarks_px.shape == (14, 2)
     # What Blender shows: landmarks = pose ∘ project(fitted + U a); the displacements are U a plus
-    # the observed residual, in x and y of the measured vertices only.
+    # the observed residual, in x and y of the measured vertices and the pose's fixed nodes only.
     Ua = (physics.U @ r.actuations).reshape(-1, 3)
     pose = Pose(*r.pose, center=tr.pose0.center)
     lm = pose.apply(placement.project((placement.vertices + Ua)[[model.landmarks[n] for n in LANDMARK_NAMES]]))
     assert np.allclose(lm, r.landmarks_px, atol=1e-6)
     extra = r.displacements - Ua
     assert np.allclose(extra[:, 2], 0.0)
-    unmeasured = np.setdiff1d(np.arange(len(Ua)), tr.meas_idx)
+    assert np.array_equal(tr.residual_idx, np.concatenate([tr.meas_idx, tr.fixed_idx]))
+    unmeasured = np.setdiff1d(np.arange(len(Ua)), tr.residual_idx)
     assert np.allclose(extra[unmeasured], 0.0)
-    assert np.allclose(extra[tr.meas_idx, :2], tr.residual_mm)
+    assert np.allclose(extra[tr.residual_idx, :2], tr.residual_mm)
+    assert np.array_equal(FaceTracker(model, physics, placement, ref, 30.0,
+                                      residual_on_fixed=False).residual_idx, tr.meas_idx)
     with pytest.raises(EstimationError):
         tr.step(ref[:-2])
     with pytest.raises(EstimationError):
@@ -84,7 +87,17 @@ def test_residual_motion_is_the_posterior_mean_of_the_muscles_response_and_the_m
     tr.last_measurement = Ua_px + r
     tr._last_info_px = (info[:, 0, 0], info[:, 0, 1], info[:, 1, 1])
     tr._last_robust = robust
+    # The fixed nodes: no muscle response there, so the prior is the pose alone (0); node 0
+    # measured almost perfectly, node 1 slid 5 px (past the Huber knee: down-weighted, not dropped).
+    f = len(tr.fixed_idx)
+    rf = rng.normal(0.0, 0.3, (f, 2))
+    rf[1] = (0.0, 5.0)
+    Bf = rng.normal(size=(f, 2, 2))
+    info_f = Bf @ Bf.transpose(0, 2, 1) + 0.5 * np.eye(2)
+    info_f[0] = 1e8 * np.eye(2)
+    tr._last_fixed = (rf, (info_f[:, 0, 0], info_f[:, 0, 1], info_f[:, 1, 1]))
     got = tr.residual_motion(a)
+    assert got.shape == (v + f, 2)
     w = np.maximum(robust, 1e-6)
     if variance == "region":
         region = np.asarray(model.vertex_region)[tr.meas_idx]
@@ -93,15 +106,27 @@ def test_residual_motion_is_the_posterior_mean_of_the_muscles_response_and_the_m
         weights = np.bincount(region, w, minlength=spread.shape[1])
         su2 = (spread @ sums) / (2 * (spread @ weights))
         assert su2[far].mean() > 5 * su2[~far].mean()    # a local variance, not one number
+        spread_f = tr.mapping.coarse_weights[tr.fixed_idx]
+        su2_f = (spread_f @ sums) / (2 * (spread_f @ weights))
     else:
         su2 = np.full(v, (w * (r ** 2).sum(1)).sum() / (2 * w.sum()))
+        su2_f = np.full(f, su2[0])
     Lm = np.linalg.inv(info) / w[:, None, None]
     want = np.einsum("v,vij,vj->vi", su2, np.linalg.inv(su2[:, None, None] * np.eye(2) + Lm), r)
-    assert np.allclose(got, want, rtol=1e-6, atol=1e-9)
+    assert np.allclose(got[:v], want, rtol=1e-6, atol=1e-9)
     assert np.allclose(got[0], r[0], atol=1e-6)          # a perfect measurement is taken whole
     assert np.abs(got[1:3]).max() < 1e-6                 # an unmeasured or rejected one not at all
-    # Where the muscles explain the measurement exactly, nothing is added.
+    wf = np.minimum(1.0, tr.o.huber_px / np.hypot(*rf.T))
+    assert wf[1] == pytest.approx(0.2)
+    Lf = np.linalg.inv(info_f) / wf[:, None, None]
+    want_f = np.einsum("v,vij,vj->vi", su2_f, np.linalg.inv(su2_f[:, None, None] * np.eye(2) + Lf), rf)
+    assert np.allclose(got[v:], want_f, rtol=1e-6, atol=1e-9)
+    assert np.allclose(got[v], rf[0], atol=1e-6)
+    assert 0.0 < got[v + 1, 1] < 5.0
+    # Where the muscles explain the measurement exactly and the fixed nodes did not move, nothing
+    # is added.
     tr.last_measurement = Ua_px.copy()
+    tr._last_fixed = (np.zeros((f, 2)), tr._last_fixed[1])
     assert np.abs(tr.residual_motion(a)).max() < 1e-12
     with pytest.raises(EstimationError, match="residual_variance"):
         FaceTracker(model, physics, placement, ref, 30.0, residual_variance="vertex")

@@ -74,6 +74,38 @@ def test_residual_pass_brings_the_reported_displacements_closer_and_leaves_the_e
 
 
 @pytest.mark.slow
+def test_displacements_follow_the_skin_sliding_over_the_fixed_nodes(perturbed, tmp_path):
+    """Anger's procerus drags the skin over the nasal root down; the generator's finer mesh ends
+    its fixed bridge lower than the generic face, so some of the analyser's fixed nodes sit on
+    moving skin.  ``residual_on_fixed`` reports the measured share there: the displacements at
+    the fixed nodes come closer to the truth, and the actuations, landmarks and pose (fitted to
+    those nodes either way) are exactly those without it."""
+    import cv2
+    model, physics, ref, placement, gm, gph, gpl = perturbed
+    from solver.pipeline import quality_preset
+    clip = make_clip("anger", ref, gm, gpl, gph, 30.0, frames=26, seed=3, workdir=tmp_path)
+    _, options = quality_preset("accurate")
+    errors, outs = [], []
+    for on in (False, True):
+        tracker, out = analyse(clip, model, physics, placement, 30.0, **dict(options, residual_on_fixed=on))
+        fi = tracker.fixed_idx
+        vpx = tracker.mapping.vertex_px[fi]
+        x0, y0 = clip.box[0], clip.box[1]
+        truth = np.stack([cv2.remap(f, (vpx[:, 0] - x0).astype(np.float32)[None],
+                                    (vpx[:, 1] - y0).astype(np.float32)[None], cv2.INTER_LINEAR)[0]
+                          for f in clip.field])
+        est = out["displacements"][:, fi, :2] @ tracker.L.T
+        errors.append(float(np.sqrt(((est - truth) ** 2).sum(-1).mean())))
+        outs.append(out)
+    for key in ("actuations", "landmarks_px", "pose"):
+        assert np.array_equal(outs[0][key], outs[1][key]), key
+    assert not np.abs(outs[0]["displacements"][:, tracker.fixed_idx]).any()
+    # (0.328 → 0.317 px on this clip: the flow sees a tenth of the 4 px the skin slides at the
+    # bridge's edge, where it is squeezed to half its length within 2 px — see BENCHMARKS.md)
+    assert errors[1] < 0.985 * errors[0], errors
+
+
+@pytest.mark.slow
 def test_same_model_smile_has_no_crosstalk_into_inactive_groups(tmp_path):
     """With the analysing face itself generating the clip, the only errors are the flow's and the
     codec's: the feed-forward's sparsity prior keeps them out of the groups the smile does not use
@@ -209,7 +241,7 @@ def test_insertion_calibration_finds_the_moved_insertions(perturbed, tmp_path):
         np.testing.assert_allclose(out["landmarks_px"][t], want, atol=1e-6)
     # A conversion keeps each frame's residual against the final keys: with them it adds up to the
     # displacements the frame reported (its keys rebuilt from its shifts).
-    mi, a, shifts = tracker.meas_idx, out["actuations"], out["insertion_shift"]
+    mi, a, shifts = tracker.residual_idx, out["actuations"], out["insertion_shift"]
     reported = out["displacements"][:, mi, :2]
     then = np.stack([(calibrated_responses(model, physics, shifts[t]) @ a[t]).reshape(-1, 3)[mi, :2]
                      for t in range(len(a))])
