@@ -77,8 +77,14 @@ class QualityError(ValueError):
 #: of the 20 active linear muscles of four cases).  Real clip: the mouth corners 3.56 → 2.50 px
 #: from a Lucas–Kanade track on average (95th percentile 5.55 → 6.02).  Not in ``fast``: about
 #: 3 ms a frame, which its 60 frames/s goal has no room for.
+#: ``accurate`` iterates its passes until one moves the estimate less than 0.03 px (at most four;
+#: was two, stopping at 0.1 px): the iterated correction had not converged on anger's inner brows.
+#: Round trip, perturbed, three noise/head-motion seeds: anger's landmarks 0.330 / 0.313 / 0.314 →
+#: 0.279 / 0.267 / 0.258 px, its vertices 0.283 / 0.261 / 0.277 → 0.270 / 0.247 / 0.264; goals
+#: missed 5 → 3; 3.6 passes a frame on average instead of 2.0, the analysis about 40 % longer.
 QUALITY_PRESETS = {
-    "accurate": {"iterations": 2, "max_face_px": 320.0, "warp_iterations": 6, "residual_pass": True,
+    "accurate": {"iterations": 4, "iteration_tol_px": 0.03, "max_face_px": 320.0, "warp_iterations": 6,
+                 "residual_pass": True,
                  "calibrate_insertions": True,
                  "flow_options": {"edge": None, "sigma": (5.0, 7.0), "refine": 10.0},
                  "estimator": {"sparsity_groups": MUSCLE_PARTS, "sparsity_group_share": 0.5}},
