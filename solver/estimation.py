@@ -1027,7 +1027,7 @@ class FaceTracker:
     def recalibrated_residual(self, residual_mm, actuations, shifts):
         """(T, v, 2) ``residual_mm`` (each frame's :attr:`residual_mm`, reported against the
         shape keys of its time) against the final calibration's: ``U a`` plus it stays the
-        displacement each frame reported at the measured vertices."""
+        displacement each frame reported at :attr:`residual_idx`."""
         out = np.array(residual_mm, dtype=np.float32, copy=True)
         if self._dU is not None:
             out -= self._recalibration(self.residual_idx, actuations, shifts).astype(np.float32)
