@@ -805,7 +805,8 @@ class TrackerOptions:
     # moved insertion, a stiffer region), so a frame-wide σu² took too little where the face
     # differs and too much where it does not.  Measured on the round trip (accurate, vertices px,
     # perturbed), frame → region: disgust 0.28 → 0.25, raise_brow 0.27 → 0.24, smile 0.24 → 0.23;
-    # same model 0.09 → 0.10.
+    # same model 0.09 → 0.10.  That σu² scaled by 0.5 or 2 (iterated passes, the fixed nodes'
+    # share): anger 0.270 → 0.274 either way, disgust 0.198 → 0.201 / 0.204 — it is not too small.
     residual_variance: str = "region"
     # The share is also reported at the fixed nodes (the pose's): they hold no muscle response,
     # but the skin over them can still slide — the procerus drags the skin over the nasal root,
@@ -820,6 +821,8 @@ class TrackerOptions:
     # It does not feed the estimate: the actuations, landmarks and pose stay as they are.  One more
     # synthesis and flow a frame (`accurate` only).  Round trip, accurate, vertices px: disgust
     # 0.252 → 0.237, anger 0.296 → 0.286, raise_brow 0.241 → 0.226, the smile 0.230 → 0.233.
+    # Repeating that pass around each new share converges slowly (two / three: anger 0.270 →
+    # 0.268 / 0.268, disgust 0.198 → 0.194 / 0.193, the smile 0.213 → 0.216 / 0.218): not taken.
     residual_pass: bool = False
     # Per-subject calibration of the linear muscles' insertions (FaceTracker.insertion_shift; the
     # thesis's §8.6 names its "generic muscles and attachments" as a limit of the model): the
