@@ -823,6 +823,8 @@ class TrackerOptions:
     # 0.252 → 0.237, anger 0.296 → 0.286, raise_brow 0.241 → 0.226, the smile 0.230 → 0.233.
     # Repeating that pass around each new share converges slowly (two / three: anger 0.270 →
     # 0.268 / 0.268, disgust 0.198 → 0.194 / 0.193, the smile 0.213 → 0.216 / 0.218): not taken.
+    # Its flow with finer windows (σ 3 / 5 px) measured the same (anger 0.269); with a weaker
+    # variational smoothness (α 3 instead of 10) every case's vertices got worse (anger 0.311).
     residual_pass: bool = False
     # Per-subject calibration of the linear muscles' insertions (FaceTracker.insertion_shift; the
     # thesis's §8.6 names its "generic muscles and attachments" as a limit of the model): the
