@@ -163,8 +163,10 @@ def main(argv=None) -> int:
               "*quality* is `$FACSPLUS_QUALITY` (`solver.pipeline.QUALITY_PRESETS`): `fast` (the "
               f"default) runs one analysis-by-synthesis pass a frame with the face analysed at {fast_px:g} px "
               f"(frames downscaled ×{fast_px / clip_face_px:.2f} in the decoder thread, counted in *decode s*); "
-              f"`accurate` two passes at full resolution (this clip's face is {clip_face_px:g} px tall, under "
-              f"its {QUALITY_PRESETS['accurate']['max_face_px']:g} px cap) and one more for the reported "
+              f"`accurate` up to {QUALITY_PRESETS['accurate']['iterations']} passes, until one moves the "
+              f"estimate less than {QUALITY_PRESETS['accurate']['iteration_tol_px']:g} px, at full resolution "
+              f"(this clip's face is {clip_face_px:g} px tall, under its "
+              f"{QUALITY_PRESETS['accurate']['max_face_px']:g} px cap) and one more for the reported "
               "displacements (`residual_pass`; counted in *flow s*).  "
               "The last column is issue 6's real-footage check (≥ 5× required).",
               "", f"Load average when the runs ended: {os.getloadavg()[0]:.1f} (shared machine)."]

@@ -86,8 +86,8 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
         name="Analysis Quality", default="fast", update=_update,
         items=[("fast", "Fast", "One analysis-by-synthesis pass a frame; faces analysed at up to "
                 "200 px (over 60 frames/s on two cores)"),
-               ("accurate", "Accurate", "Two passes a frame; faces analysed at up to 320 px "
-                "(about 4.5 times slower, more precise on small or fast local motions)")],
+               ("accurate", "Accurate", "Up to four passes a frame; faces analysed at up to 320 px "
+                "(about 11 times slower, more precise on small or fast local motions)")],
         description="Speed against precision of Analyze ($FACSPLUS_QUALITY overrides it)")
 
     def draw(self, context):

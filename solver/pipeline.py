@@ -29,11 +29,12 @@ class QualityError(ValueError):
 #: Analysis presets: analysis-by-synthesis passes per frame and the working resolution (the
 #: face's larger side, px; larger faces are analysed on downscaled frames, see
 #: ``estimation.WorkingScale``).  ``fast`` (the default of ``convert`` and Analyze) runs one pass on
-#: faces of up to 200 px: the whole ``convert`` runs at over 60 frames/s on a 2-core machine.
-#: ``accurate`` adds a second pass at up to 320 px, about 4.5 times slower, for small or fast local
-#: motions (figures in BENCHMARKS.md, "End to end" and "Round trip").  Below ~170 px a raised brow
-#: is lost in one pass (round trip raise_brow 0.44 px at 175 px, 0.77 px at 165 px, 0.39 px at
-#: 200 px, measured with the σ 7 window), hence 200.
+#: faces of up to 200 px: the whole ``convert`` runs at over 60 frames/s on a 2-core machine
+#: where OpenCV's DIS medium alone takes 10.4 s for the benchmark's 480 frames (47.6 where it takes
+#: 15.2 s).  ``accurate`` iterates up to four passes at up to 320 px, about 11 times slower, for
+#: small or fast local motions (figures in BENCHMARKS.md, "End to end" and "Round trip").
+#: Below ~170 px a raised brow is lost in one pass (round trip raise_brow 0.44 px at 175 px,
+#: 0.77 px at 165 px, 0.39 px at 200 px, measured with the σ 7 window), hence 200.
 #: Both narrow the finest flow level's window (σ 5 px instead of 7: the window sums of the strided
 #: finest level then span 3 instead of 5 solution-grid pixels, effective σ ≈ 4.6 instead of 8 px)
 #: and let the parts of one muscle share half of their sparsity prior
@@ -82,6 +83,9 @@ class QualityError(ValueError):
 #: Round trip, perturbed, three noise/head-motion seeds: anger's landmarks 0.330 / 0.313 / 0.314 →
 #: 0.279 / 0.267 / 0.258 px, its vertices 0.283 / 0.261 / 0.277 → 0.270 / 0.247 / 0.264; goals
 #: missed 5 → 3; 3.6 passes a frame on average instead of 2.0, the analysis about 40 % longer.
+#: The real clip's laugh takes all four (its analysis 1.7× longer; ``convert`` 4.47 → 7.36 times
+#: the time of DIS medium alone on its frames): zygomatic ratio 28.5 → 27.8×, clipped actuations
+#: 21 → 23, mouth corners against Lucas–Kanade mean 3.58 → 4.10 px (95th percentile 7.43 → 7.56).
 QUALITY_PRESETS = {
     "accurate": {"iterations": 4, "iteration_tol_px": 0.03, "max_face_px": 320.0, "warp_iterations": 6,
                  "residual_pass": True,
