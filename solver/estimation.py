@@ -1057,11 +1057,11 @@ class FaceTracker:
         ``(U + ∂U/∂s · s) a``: linear in s, with columns ``∂U_i/∂s · a_i``.  Normal equations are
         summed over the frames — each frame's residual is against the responses calibrated so far,
         so its columns times the current shift are added back: the equations stay in the shift from
-        the generic face's insertions, whose fixed point is the true shift (without that term
-        the frames after the first would pull the estimate to half of it or less); the posterior mean under
-        the prior ``s ~ N(0, insertion_prior²)``
-        (measurement information divided by ``insertion_deflation``) is clipped to
-        ±``insertion_limit``.  A muscle relaxing (a < 0) adds nothing: its insertion barely moves.
+        the generic face's insertions, whose fixed point is the true shift (without that term the
+        frames after the first would pull the estimate to half of it or less); the posterior mean
+        under the prior ``s ~ N(0, insertion_prior²)`` (measurement information divided by
+        ``insertion_deflation``) is clipped to ±``insertion_limit``.  A muscle relaxing (a < 0)
+        adds nothing: its insertion barely moves.
         """
         o = self.o
         cols = self._shift_cols
