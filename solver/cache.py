@@ -68,11 +68,39 @@ def content_hash(*parts) -> str:
     return h.hexdigest()
 
 
+def _umask() -> int:
+    try:            # Linux: read it without changing it (os.umask would, for every thread)
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def mkstemp_default_mode(**kwargs) -> tuple[int, str]:
+    """:func:`tempfile.mkstemp` for a file that is renamed onto an output: its permissions are the
+    ones ``open()`` would give (0o666 less the umask) — mkstemp's private 0o600 would otherwise
+    survive the rename, and a CSV or ``.npz`` written for a team would be readable by its owner
+    only."""
+    fd, name = tempfile.mkstemp(**kwargs)
+    try:
+        os.chmod(name, 0o666 & ~_umask())
+    except BaseException:
+        os.close(fd)
+        os.unlink(name)
+        raise
+    return fd, name
+
+
 def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
     """Write ``arrays`` to ``path`` under a temporary name in the same folder, then rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    fd, tmp = mkstemp_default_mode(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **arrays)

@@ -8,12 +8,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .actuators import LANDMARK_NAMES
+from .cache import mkstemp_default_mode
 
 
 class LandmarkError(ValueError):
@@ -104,7 +104,7 @@ def save_landmarks(path: str | os.PathLike, landmarks: LandmarkSet) -> None:
     """Write ``landmarks`` as JSON atomically (temporary name, then rename)."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".landmarks.", suffix=".tmp")
+    fd, tmp = mkstemp_default_mode(dir=folder, prefix=".landmarks.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             json.dump(landmarks.as_dict(), f, indent=1)

@@ -8,12 +8,12 @@ from __future__ import annotations
 import io
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .actuators import ACTUATOR_IDS, ACTUATION_RANGE, AU_NAMES, LANDMARK_NAMES, au_intensities
+from .cache import mkstemp_default_mode
 
 POSE_COLUMNS = ("pose_tx", "pose_ty", "pose_scale", "pose_roll")
 
@@ -119,8 +119,8 @@ class OutputSet:
     def temp(self, kind: str) -> Path:
         if kind not in self._temps:
             target = self.targets[kind]
-            fd, name = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}",
-                                        dir=target.parent)
+            fd, name = mkstemp_default_mode(prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}",
+                                          dir=target.parent)
             os.close(fd)
             self._temps[kind] = Path(name)
         return self._temps[kind]

@@ -28,13 +28,13 @@ import json
 import os
 from pathlib import Path
 import sys
-import tempfile
 from typing import Callable, Iterable
 
 import numpy as np
 
 from . import MODEL_VERSION
 from .actuators import EXPRESSION_NAMES, N_ACTUATORS
+from .cache import mkstemp_default_mode
 from .analysis import (AnalysisError, Event, FeatureOptions, class_mean, detect_events,
                        dominant_event, event_feature)
 
@@ -212,7 +212,7 @@ def save_db(db: dict, path) -> None:
     """Write the database JSON atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    fd, tmp = mkstemp_default_mode(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         # one line per class mean: the file stays readable and diffs stay small
         means = db.get("means", {})

@@ -513,17 +513,22 @@ def _physics_U(model_hash):
 def write_png(path, img) -> None:
     """Write a PNG atomically (temporary name + rename)."""
     import os
-    import tempfile
+
+    from .cache import mkstemp_default_mode
 
     cv2 = _cv2()
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise OSError(f"cannot encode {path}")
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
-        f.write(buf.tobytes())
-    os.replace(tmp, path)
+    fd, tmp = mkstemp_default_mode(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
 
 
 def report(result, out_dir, *, U=None, vertices=None, db=None,

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 from types import SimpleNamespace
 
 import numpy as np
@@ -79,3 +81,31 @@ def test_keyboard_interrupt_leaves_nothing(tmp_path):
             out.check_writable()
             raise KeyboardInterrupt
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX permission bits")
+@pytest.mark.parametrize("umask", [0o022, 0o027])
+def test_outputs_get_the_permissions_open_would_give(tmp_path, umask):
+    """The atomic writers rename a mkstemp file (private, 0o600) onto the output: the output must
+    still get 0o666 less the umask, as a file opened for writing would."""
+    from solver.cache import atomic_save_npz
+    from solver.landmarks import parse_landmarks, save_landmarks
+    from solver.recognition import save_db
+    from solver.report import write_png
+
+    old = os.umask(umask)
+    try:
+        with OutputSet({"csv": tmp_path / "a.csv", "json": tmp_path / "a.json"}) as out:
+            write_csv(out.temp("csv"), fake_result())
+            write_json(out.temp("json"), {"a": 1})
+        pts = {name: [100.0 + 20 * i, 100.0 + 10 * (i % 5)] for i, name in enumerate(LANDMARK_NAMES)}
+        save_landmarks(tmp_path / "a.landmarks.json",
+                       parse_landmarks({"frame": 0, "image_size": [640, 360], "points": pts}))
+        atomic_save_npz(tmp_path / "entry.npz", x=np.zeros(3))
+        save_db({"means": {"smile": [0.0, 1.0]}}, tmp_path / "db.json")
+        write_png(tmp_path / "figure.png", np.zeros((4, 4, 3), np.uint8))
+    finally:
+        os.umask(old)
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir()}
+    assert modes == dict.fromkeys(["a.csv", "a.json", "a.landmarks.json", "entry.npz", "db.json",
+                                   "figure.png"], 0o666 & ~umask)
