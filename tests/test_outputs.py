@@ -84,7 +84,7 @@ def test_keyboard_interrupt_leaves_nothing(tmp_path):
 
 
 @pytest.mark.skipif(os.name != "posix", reason="POSIX permission bits")
-@pytest.mark.parametrize("umask", [0o022, 0o027])
+@pytest.mark.parametrize("umask", [0o022, 0o027], ids=["umask022", "umask027"])
 def test_outputs_get_the_permissions_open_would_give(tmp_path, umask):
     """The atomic writers rename a mkstemp file (private, 0o600) onto the output: the output must
     still get 0o666 less the umask, as a file opened for writing would."""
