@@ -8,6 +8,7 @@ them (model, materials, muscle table, frame interval, code version) and are writ
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -96,14 +97,16 @@ def mkstemp_default_mode(**kwargs) -> tuple[int, str]:
     return fd, name
 
 
-def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
-    """Write ``arrays`` to ``path`` under a temporary name in the same folder, then rename."""
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "wb", **open_kwargs):
+    """Open a temporary file beside ``path`` for writing: renamed onto ``path`` when the block
+    ends cleanly, removed on any exception (``KeyboardInterrupt`` included), so ``path`` is never
+    half-written.  Its permissions are those ``open()`` would give (:func:`mkstemp_default_mode`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = mkstemp_default_mode(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    fd, tmp = mkstemp_default_mode(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+        with os.fdopen(fd, mode, **open_kwargs) as f:
+            yield f
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -111,6 +114,14 @@ def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
+    """Write ``arrays`` to ``path`` under a temporary name in the same folder, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path) as f:
+        np.savez(f, **arrays)
 
 
 def cached(kind: str, key: str, build: Callable[[], dict]) -> dict:

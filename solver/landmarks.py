@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .actuators import LANDMARK_NAMES
-from .cache import mkstemp_default_mode
+from .cache import atomic_open
 
 
 class LandmarkError(ValueError):
@@ -102,15 +102,6 @@ def load_landmarks(path: str | os.PathLike, image_size: tuple[int, int] | None =
 
 def save_landmarks(path: str | os.PathLike, landmarks: LandmarkSet) -> None:
     """Write ``landmarks`` as JSON atomically (temporary name, then rename)."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = mkstemp_default_mode(dir=folder, prefix=".landmarks.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(landmarks.as_dict(), f, indent=1)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(os.path.abspath(path), "w", encoding="utf-8") as f:
+        json.dump(landmarks.as_dict(), f, indent=1)
+        f.write("\n")

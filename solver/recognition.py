@@ -34,7 +34,7 @@ import numpy as np
 
 from . import MODEL_VERSION
 from .actuators import EXPRESSION_NAMES, N_ACTUATORS
-from .cache import mkstemp_default_mode
+from .cache import atomic_open
 from .analysis import (AnalysisError, Event, FeatureOptions, class_mean, detect_events,
                        dominant_event, event_feature)
 
@@ -212,21 +212,14 @@ def save_db(db: dict, path) -> None:
     """Write the database JSON atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = mkstemp_default_mode(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        # one line per class mean: the file stays readable and diffs stay small
-        means = db.get("means", {})
-        doc = dict(db, means={c: f"@@{c}@@" for c in means})
-        text = json.dumps(doc, indent=1)
-        for c, v in means.items():
-            text = text.replace(json.dumps(f"@@{c}@@"), json.dumps(v))
-        with os.fdopen(fd, "w") as f:
-            f.write(text + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    # one line per class mean: the file stays readable and diffs stay small
+    means = db.get("means", {})
+    doc = dict(db, means={c: f"@@{c}@@" for c in means})
+    text = json.dumps(doc, indent=1)
+    for c, v in means.items():
+        text = text.replace(json.dumps(f"@@{c}@@"), json.dumps(v))
+    with atomic_open(path, "w") as f:
+        f.write(text + "\n")
 
 
 def validate_db(db, source: str = "database") -> dict:

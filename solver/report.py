@@ -512,23 +512,14 @@ def _physics_U(model_hash):
 
 def write_png(path, img) -> None:
     """Write a PNG atomically (temporary name + rename)."""
-    import os
-
-    from .cache import mkstemp_default_mode
+    from .cache import atomic_open
 
     cv2 = _cv2()
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise OSError(f"cannot encode {path}")
-    path = Path(path)
-    fd, tmp = mkstemp_default_mode(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_open(path) as f:
+        f.write(buf.tobytes())
 
 
 def report(result, out_dir, *, U=None, vertices=None, db=None,

@@ -109,3 +109,19 @@ def test_outputs_get_the_permissions_open_would_give(tmp_path, umask):
     modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir()}
     assert modes == dict.fromkeys(["a.csv", "a.json", "a.landmarks.json", "entry.npz", "db.json",
                                    "figure.png"], 0o666 & ~umask)
+
+
+def test_atomic_open_leaves_the_target_whole_on_an_interrupt(tmp_path):
+    """``solver.cache.atomic_open``, behind the landmarks, the database, the PNGs, the cache and
+    BENCHMARKS.md: an exception inside the block leaves the old file as it was and no temporary."""
+    from solver.cache import atomic_open
+    target = tmp_path / "db.json"
+    target.write_text("old\n")
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_open(target, "w") as f:
+            f.write("half of the new")
+            raise KeyboardInterrupt
+    assert target.read_text() == "old\n" and [p.name for p in tmp_path.iterdir()] == ["db.json"]
+    with atomic_open(target, "w") as f:
+        f.write("new\n")
+    assert target.read_text() == "new\n" and [p.name for p in tmp_path.iterdir()] == ["db.json"]
