@@ -10,8 +10,9 @@ with the same head motion, camera noise (σ = 2) and mp4v round trip.
         [--reference-flow]   (also each perturbed clip with the tracker's flow refined by OpenCV's
                               Dual TV-L1: is our flow what limits the goals?  About 25x slower)
 
-Only the full default set-up (any ``--quality``) writes its tables to BENCHMARKS.md; any other
-set-up is printed only.
+Only the full default set-up (any ``--quality``) writes its tables to BENCHMARKS.md, and the same
+with ``--no-codec`` or ``--noise 0`` (each a section of its own: what the codec and the noise cost);
+any other set-up is printed only.
 """
 from __future__ import annotations
 
@@ -158,9 +159,13 @@ def main(argv=None) -> int:
                 if worst is None or score > worst[0]:
                     worst = (score, case)
     y = lambda b: "✓" if b else "✗"  # noqa: E731
+    # The camera ablations (no codec, no noise) are tables of their own: what each costs.
+    camera = [text for text, off in (("without the mp4v round trip", args.no_codec),
+                                     ("without camera noise", args.noise == 0.0)) if off]
     lines = [
         "## Round trip: perturbed model → generic face (issue 5)" + ("" if quality == "accurate" else
-                                                                   f" — quality `{quality}`"),
+                                                                   f" — quality `{quality}`")
+        + "".join(f" — {text}" for text in camera),
         "",
         f"{machine_line()}.  skimage astronaut ×1.5 about the face ({ASTRONAUT_SIZE[0]}×{ASTRONAUT_SIZE[1]}), "
         f"{args.frames} frames at {FPS:g} fps per case (neutral, raised-cosine onset, apex, offset).  "
@@ -229,11 +234,13 @@ def main(argv=None) -> int:
               + (f" (and {reference_seconds:.0f} s for `--reference-flow`)." if reference_rows else ".")]
     md = "\n".join(lines)
     print(md)
-    suffix = "" if quality == "accurate" else f"_{quality}"
-    # Only the full table of the issue's set-up is the table of record.
+    suffix = ("" if quality == "accurate" else f"_{quality}") + ("_no_codec" if args.no_codec else "") \
+        + ("_no_noise" if args.noise == 0.0 else "")
+    # Only the full table of the issue's set-up is the table of record (and, as sections of their
+    # own, the same without the codec or without the noise).
     partial = [name for name, off in (("--cases", cases != list(CASES)), ("--frames", args.frames != 40),
                                       ("--sparsity", args.sparsity is not None),
-                                      ("--noise", args.noise != 2.0), ("--no-codec", args.no_codec),
+                                      ("--noise", args.noise not in (2.0, 0.0)),
                                       ("--density", args.density != 1.4),
                                       ("--insertion-shift", args.insertion_shift != 0.1),
                                       ("--stiffness", args.stiffness != 0.2)) if off]
