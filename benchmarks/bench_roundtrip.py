@@ -160,12 +160,12 @@ def main(argv=None) -> int:
                     worst = (score, case)
     y = lambda b: "✓" if b else "✗"  # noqa: E731
     # The camera ablations (no codec, no noise) are tables of their own: what each costs.
-    camera = [text for text, off in (("without the mp4v round trip", args.no_codec),
-                                     ("without camera noise", args.noise == 0.0)) if off]
+    camera = [(text, tag) for text, tag, off in (("without the mp4v round trip", "_no_codec", args.no_codec),
+                                                 ("without camera noise", "_no_noise", args.noise == 0.0)) if off]
     lines = [
         "## Round trip: perturbed model → generic face (issue 5)" + ("" if quality == "accurate" else
                                                                    f" — quality `{quality}`")
-        + "".join(f" — {text}" for text in camera),
+        + "".join(f" — {text}" for text, _ in camera),
         "",
         f"{machine_line()}.  skimage astronaut ×1.5 about the face ({ASTRONAUT_SIZE[0]}×{ASTRONAUT_SIZE[1]}), "
         f"{args.frames} frames at {FPS:g} fps per case (neutral, raised-cosine onset, apex, offset).  "
@@ -234,8 +234,7 @@ def main(argv=None) -> int:
               + (f" (and {reference_seconds:.0f} s for `--reference-flow`)." if reference_rows else ".")]
     md = "\n".join(lines)
     print(md)
-    suffix = ("" if quality == "accurate" else f"_{quality}") + ("_no_codec" if args.no_codec else "") \
-        + ("_no_noise" if args.noise == 0.0 else "")
+    suffix = ("" if quality == "accurate" else f"_{quality}") + "".join(tag for _, tag in camera)
     # Only the full table of the issue's set-up is the table of record (and, as sections of their
     # own, the same without the codec or without the noise).
     partial = [name for name, off in (("--cases", cases != list(CASES)), ("--frames", args.frames != 40),
