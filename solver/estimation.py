@@ -1509,22 +1509,22 @@ class FaceTracker:
         a_, b_, c_ = self._last_info_px
         w = np.ones(len(mi)) if self._last_robust is None else np.maximum(self._last_robust, 1e-6)
         wr2 = w * (r * r).sum(1)
-        if self.o.residual_variance == "frame":
-            su2 = np.full(len(mi), wr2.sum() / max(2.0 * w.sum(), 1e-300))
-        else:
-            C, R = self._region_spread, self._region_sum
-            su2 = (C @ (R @ wr2)) / np.maximum(2.0 * (C @ (R @ w)), 1e-300)
-        share = self._posterior_share(r, su2, w, a_, b_, c_)
+        # σu² per vertex from the region windows' sums (each window summed once, spread twice)
+        frame = self.o.residual_variance == "frame"
+        region_wr2, region_w = (wr2.sum(), w.sum()) if frame else (self._region_sum @ wr2, self._region_sum @ w)
+
+        def sigma_u2(spread):
+            if frame:
+                return np.full(len(spread), region_wr2 / max(2.0 * region_w, 1e-300))
+            return (spread @ region_wr2) / np.maximum(2.0 * (spread @ region_w), 1e-300)
+
+        share = self._posterior_share(r, sigma_u2(self._region_spread), w, a_, b_, c_)
         if self._last_fixed is None:
             return np.concatenate([share, np.zeros((len(self._residual_fixed), 2))])
         # The fixed nodes: prior U a = 0 (the pose), σu² from the free vertices' residual in the
         # windows around them, the Huber weight the correction would give their residual.
         rf, (fa, fb, fc) = self._last_fixed
-        if self.o.residual_variance == "frame":
-            su2_f = np.full(len(rf), su2[0] if len(su2) else 0.0)
-        else:
-            C = self._fixed_spread
-            su2_f = (C @ (R @ wr2)) / np.maximum(2.0 * (C @ (R @ w)), 1e-300)
+        su2_f = sigma_u2(self._fixed_spread)
         wf = np.minimum(1.0, self.o.huber_px / np.maximum(np.hypot(rf[:, 0], rf[:, 1]), 1e-9))
         return np.concatenate([share, self._posterior_share(rf, su2_f, wf, fa, fb, fc)])
 
