@@ -281,6 +281,21 @@ def invert_displacement(field: np.ndarray, origin, q: np.ndarray, iterations: in
     return np.where(better[..., None], p, p_fixed)
 
 
+def shown_by_frame(field: np.ndarray, origin, points: np.ndarray, displacement: np.ndarray,
+                   iterations: int = 8, tol_px: float = 0.5) -> np.ndarray:
+    """(n,) bool: whether a frame rendered by :func:`warp_frame` shows the skin at ``points``
+    (placement px) where ``field`` moved it by ``displacement`` (n, 2) px.
+
+    Where the generating map folds over (det(I + ∇D) < 0: skin pushed over other skin, anger's
+    inner brows and nasal root), several points land on one pixel and the frame shows one of
+    them; a point is shown when the renderer's own inverse at its image returns it (to
+    ``tol_px``).  The skin under a fold has no image motion for any tracker to measure.
+    """
+    pts = np.asarray(points, np.float64)
+    back = invert_displacement(field, origin, (pts + displacement)[None], iterations)[0]
+    return np.hypot(*(back - pts).T) <= tol_px
+
+
 def warp_frame(ref: np.ndarray, field: np.ndarray, box, pose, iterations: int = 8) -> np.ndarray:
     """Frame = ref warped by the non-rigid ``field`` (placement px over ``box``) then ``pose``.
 
@@ -477,6 +492,12 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
                            np.asarray(model.lower_lip_seam)]).astype(np.int64)
     seen[edge] = False
     v_err = float(np.sqrt(((est_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
+    # The same over the skin the frames show: not under a fold of the generating map, where
+    # the frame shows other skin (``shown_by_frame``; the goal above still counts it).
+    shown = np.stack([shown_by_frame(clip.field[i], (x0, y0), vpx[seen], truth_v[i, seen])
+                      for i in range(T)])
+    v_shown = float(np.sqrt(((est_v - truth_v)[:, seen][shown] ** 2).sum(-1).mean()))
+    v_hidden = float(1.0 - shown.mean())
     # The same vertices from the Kalman estimate itself (Ψ q̂), as for the landmarks above.
     v_modal = float(np.sqrt(((modal_v - truth_v)[:, seen] ** 2).sum(-1).mean()))
     v_muscles = float(np.sqrt(((ua - truth_v)[:, seen] ** 2).sum(-1).mean()))
@@ -548,7 +569,7 @@ def scores(clip: Clip, out: dict, tracker) -> dict:
     res = dict(lm_rms=lm_rms, lm_modal_rms=lm_modal_rms, lm_observed_rms=lm_observed_rms,
                lm_motion_rms=lm_motion_rms, fit_leak=fit_leak,
                v_rms=v_err, v_modal_rms=v_modal, v_muscles_rms=v_muscles, v_motion_rms=v_motion,
-               v_measured_rms=v_meas, v_span_rms=v_span,
+               v_measured_rms=v_meas, v_span_rms=v_span, v_shown_rms=v_shown, v_hidden=v_hidden,
                v_span_bounded_rms=v_span_bounded, v_low_info_share=v_low_info_share,
                pose_t=pose_t, pose_r=pose_r, pose_s=pose_s, r=r, leak=leak,
                frames_failed=int((~out["success"]).sum()), clipped=int(tracker.clipped_count))

@@ -192,6 +192,30 @@ def test_generator_inverts_a_strong_stretch_exactly():
     assert np.hypot(*(p_fp + d - q).transpose(2, 0, 1)).max() > 1.0
 
 
+def test_skin_under_a_fold_is_not_shown_by_the_frame():
+    """``shown_by_frame``: where the generating map folds (a strip pushed 6 px down over the still
+    one below it, det(I + ∇D) = −1 at the crease), two points land on one pixel and at most one of
+    them is shown; away from the fold every point is."""
+    from solver.roundtrip import shown_by_frame
+
+    h, w = 60, 20
+    ys = np.mgrid[0:h, 0:w][0].astype(np.float64)
+    push = 6.0 / (1.0 + np.exp((ys - 30.0) / 0.75))
+    field = np.stack([np.zeros_like(push), push], -1).astype(np.float32)
+    assert (1.0 + np.gradient(push, axis=0)).min() < 0.0
+    y = np.arange(10.0, 50.0, 0.05)
+    pts = np.stack([np.full_like(y, 10.0), y], 1)
+    disp = np.stack([np.zeros_like(y), 6.0 / (1.0 + np.exp((y - 30.0) / 0.75))], 1)
+    shown = shown_by_frame(field, (0, 0), pts, disp)
+    far = (y < 18.0) | (y > 42.0)
+    assert shown[far].all()
+    assert (~shown).sum() > 20                          # the fold hides skin
+    img = y + disp[:, 1]
+    for i in np.flatnonzero(shown):
+        twins = (np.abs(img - img[i]) < 0.02) & (np.abs(y - y[i]) > 1.0)
+        assert not shown[twins].any(), (y[i], y[twins & shown])
+
+
 @pytest.mark.slow
 def test_insertion_calibration_finds_the_moved_insertions(perturbed, tmp_path):
     """``calibrate_insertions`` (the ``accurate`` preset): on a smile made by the perturbed face,
