@@ -95,6 +95,8 @@ def main(argv=None) -> int:
                     help="feed-forward sparsity prior z (EstimatorOptions.sparsity; 0 = off)")
     ap.add_argument("--noise", type=float, default=2.0, help="camera noise σ in grey levels")
     ap.add_argument("--no-codec", action="store_true", help="skip the mp4v encode/decode round trip")
+    ap.add_argument("--seed", type=int, default=10,
+                    help="noise and head-motion seed of the first case (the i-th case takes seed + i)")
     ap.add_argument("--reference-flow", action="store_true",
                     help="also analyse each perturbed clip with Dual TV-L1 refining the tracker's flow")
     args = ap.parse_args(argv)
@@ -125,7 +127,7 @@ def main(argv=None) -> int:
         for kind in ("perturbed", "same model"):
             gen = (gm, gpl, gph) if kind == "perturbed" else (model, placement, physics)
             t1 = time.perf_counter()
-            clip = make_clip(case, ref, *gen, FPS, frames=args.frames, seed=10 + i, noise=args.noise,
+            clip = make_clip(case, ref, *gen, FPS, frames=args.frames, seed=args.seed + i, noise=args.noise,
                              codec=not args.no_codec)
             t_analyse = time.perf_counter()
             tr, out = analyse(clip, model, physics, placement, FPS, estimator=est_opts, **preset)
@@ -140,7 +142,7 @@ def main(argv=None) -> int:
             ok_lr = (s["lr_ratio"] <= 0.15) if case == "smile_left" else True
             s.update(case=case, kind=kind, ok=dict(lm=ok_lm, v=ok_v, pose=ok_pose, r=ok_r, leak=ok_leak, lr=ok_lr))
             rows.append(s)
-            print(f"{case:12s} {kind:10s} lm {s['lm_rms']:.2f}/{s['lm_goal']:.2f}  v {s['v_rms']:.2f}/{s['v_goal']:.2f}"
+            print(f"{case:12s} {kind:10s} lm {s['lm_rms']:.2f}/{s['lm_goal']:.2f}  v {s['v_rms']:.2f}/{s['v_goal']:.2f} (shown {s['v_shown_rms']:.2f})"
                   f"  pose {s['pose_t']:.2f}px {s['pose_r']:.2f}° {s['pose_s']:.2f}%  r {_fmt_groups(s['r'])}"
                   f"  leak {_fmt_groups(s['leak'])}  L/R {s['lr_ratio']:.2f}  failed {s['frames_failed']}  ({dt:.0f} s)")
             if kind == "perturbed" and args.reference_flow:
@@ -196,7 +198,10 @@ def main(argv=None) -> int:
         "displacements: `U a` plus, at each measured vertex and fixed node, the posterior share of the "
         "measured motion it does not explain (`TrackerOptions.residual_motion`, `residual_on_fixed`).  "
         "Extra columns: *observed lm* = the landmarks of those displacements; *U a v* = the vertices of "
-        "the shape keys alone; "
+        "the shape keys alone; *shown v* = the vertices where the frame shows that skin, with the share "
+        "of vertex-frames it does not in brackets: under a fold of the generating map (det(I + ∇D) < 0, "
+        "skin pushed over skin) the frame shows other skin, and no flow measures the hidden skin's motion "
+        "(`solver.roundtrip.shown_by_frame`; the goal counts every interior vertex); "
         "*Ψq̂ lm*, *Ψq̂ v* = landmark and vertex RMS of the Kalman estimate itself (modal "
         "basis) instead of the shape keys `U a`; *exact-fit leak* = the largest inactive group of the best "
         "bounded fit of the 36 shape keys to the true apex motion (no flow, no noise) — the identifiability "
@@ -206,10 +211,10 @@ def main(argv=None) -> int:
         "the true motion, with any actuations / with actuations in the feed-forward's bounds (no "
         "estimate `U a` can do better).",
         "",
-        "| case | clip by | landmarks px (goal) | observed lm | Ψq̂ lm | vertices px (goal) | U a v | Ψq̂ v | "
+        "| case | clip by | landmarks px (goal) | observed lm | Ψq̂ lm | vertices px (goal) | shown v (hidden) | U a v | Ψq̂ v | "
         "measured / span floor (any a / bounded a) | pose px / ° / % | r active groups | inactive peak / top | "
         "exact-fit leak | R/L | failed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in rows:
         o = s["ok"]
@@ -217,7 +222,8 @@ def main(argv=None) -> int:
         lines.append(
             f"| {s['case']} | {s['kind']} | {_against(s['lm_rms'], s['lm_goal'])} {y(o['lm'])} | "
             f"{s['lm_observed_rms']:.2f} | {s['lm_modal_rms']:.2f} | "
-            f"{_against(s['v_rms'], s['v_goal'])} {y(o['v'])} | {s['v_muscles_rms']:.2f} | {s['v_modal_rms']:.2f} | "
+            f"{_against(s['v_rms'], s['v_goal'])} {y(o['v'])} | {s['v_shown_rms']:.2f} ({s['v_hidden']:.1%}) | "
+            f"{s['v_muscles_rms']:.2f} | {s['v_modal_rms']:.2f} | "
             f"{s['v_measured_rms']:.2f} / {s['v_span_rms']:.2f} / {s['v_span_bounded_rms']:.2f} | "
             f"{s['pose_t']:.2f} / {s['pose_r']:.2f} / {s['pose_s']:.2f} {y(o['pose'])} | "
             f"{_fmt_groups(s['r'])} {y(o['r'])} | {_fmt_groups(s['leak'])} {y(o['leak'])} | "
@@ -242,7 +248,8 @@ def main(argv=None) -> int:
                                       ("--noise", args.noise not in (2.0, 0.0)),
                                       ("--density", args.density != 1.4),
                                       ("--insertion-shift", args.insertion_shift != 0.1),
-                                      ("--stiffness", args.stiffness != 0.2)) if off]
+                                      ("--stiffness", args.stiffness != 0.2),
+                                      ("--seed", args.seed != 10)) if off]
     if partial and not args.no_write:
         print(f"(not written to BENCHMARKS.md: {', '.join(partial)} differ from the issue's set-up)")
         args.no_write = True
