@@ -142,7 +142,8 @@ def main(argv=None) -> int:
             ok_lr = (s["lr_ratio"] <= 0.15) if case == "smile_left" else True
             s.update(case=case, kind=kind, ok=dict(lm=ok_lm, v=ok_v, pose=ok_pose, r=ok_r, leak=ok_leak, lr=ok_lr))
             rows.append(s)
-            print(f"{case:12s} {kind:10s} lm {s['lm_rms']:.2f}/{s['lm_goal']:.2f}  v {s['v_rms']:.2f}/{s['v_goal']:.2f} (shown {s['v_shown_rms']:.2f})"
+            print(f"{case:12s} {kind:10s} lm {s['lm_rms']:.2f}/{s['lm_goal']:.2f}  v {s['v_rms']:.2f}/{s['v_goal']:.2f}"
+                  f" (shown {s['v_shown_rms']:.2f})"
                   f"  pose {s['pose_t']:.2f}px {s['pose_r']:.2f}° {s['pose_s']:.2f}%  r {_fmt_groups(s['r'])}"
                   f"  leak {_fmt_groups(s['leak'])}  L/R {s['lr_ratio']:.2f}  failed {s['frames_failed']}  ({dt:.0f} s)")
             if kind == "perturbed" and args.reference_flow:
@@ -211,7 +212,8 @@ def main(argv=None) -> int:
         "the true motion, with any actuations / with actuations in the feed-forward's bounds (no "
         "estimate `U a` can do better).",
         "",
-        "| case | clip by | landmarks px (goal) | observed lm | Ψq̂ lm | vertices px (goal) | shown v (hidden) | U a v | Ψq̂ v | "
+        "| case | clip by | landmarks px (goal) | observed lm | Ψq̂ lm | vertices px (goal) | shown v (hidden) | "
+        "U a v | Ψq̂ v | "
         "measured / span floor (any a / bounded a) | pose px / ° / % | r active groups | inactive peak / top | "
         "exact-fit leak | R/L | failed |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
