@@ -234,7 +234,12 @@ def dense_fields(placement, model, disp_mm: np.ndarray, box) -> np.ndarray:
     return out
 
 
-def invert_displacement(field: np.ndarray, origin, q: np.ndarray, iterations: int = 8,
+#: Newton steps of the clip renderer's inverse warp: :func:`warp_frame` renders with them and
+#: :func:`shown_by_frame` asks the same inverse which skin a frame shows.
+RENDER_NEWTON_STEPS = 8
+
+
+def invert_displacement(field: np.ndarray, origin, q: np.ndarray, iterations: int = RENDER_NEWTON_STEPS,
                         max_step_px: float = 3.0, fixed_point_iterations: int = 30) -> np.ndarray:
     """``p`` with ``p + D(p) = q`` for a displacement image ``D`` (h, w, 2) whose pixel (0, 0) sits
     at ``origin``; ``q`` (…, 2) float32/64 points.
@@ -282,7 +287,7 @@ def invert_displacement(field: np.ndarray, origin, q: np.ndarray, iterations: in
 
 
 def shown_by_frame(field: np.ndarray, origin, points: np.ndarray, displacement: np.ndarray,
-                   iterations: int = 8, tol_px: float = 0.5) -> np.ndarray:
+                   iterations: int = RENDER_NEWTON_STEPS, tol_px: float = 0.5) -> np.ndarray:
     """(n,) bool: whether a frame rendered by :func:`warp_frame` shows the skin at ``points``
     (placement px) where ``field`` moved it by ``displacement`` (n, 2) px.
 
@@ -296,7 +301,8 @@ def shown_by_frame(field: np.ndarray, origin, points: np.ndarray, displacement: 
     return np.hypot(*(back - pts).T) <= tol_px
 
 
-def warp_frame(ref: np.ndarray, field: np.ndarray, box, pose, iterations: int = 8) -> np.ndarray:
+def warp_frame(ref: np.ndarray, field: np.ndarray, box, pose,
+               iterations: int = RENDER_NEWTON_STEPS) -> np.ndarray:
     """Frame = ref warped by the non-rigid ``field`` (placement px over ``box``) then ``pose``.
 
     Backward map: for each output pixel x, ``q = pose⁻¹(x)`` and ``p + D(p) = q`` solved by
