@@ -6,7 +6,6 @@ landmarks and fixed nodes marked.  Dev-only script, OpenCV drawing (no matplotli
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -17,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from solver.actuators import REGION_NAMES  # noqa: E402
+from solver.cache import atomic_open  # noqa: E402
 from solver.facemodel import generic_face  # noqa: E402
 
 SCALE = 4.0          # px per mm
@@ -36,9 +36,11 @@ MUSCLE_COLOURS = {"linear": (40, 40, 200), "sphincter": (160, 30, 160), "jaw": (
 
 
 def _save(path: Path, img: np.ndarray) -> None:
-    tmp = path.with_suffix(".tmp.png")
-    cv2.imwrite(str(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    os.replace(tmp, path)
+    ok, png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:
+        raise RuntimeError(f"could not encode {path.name} as PNG")
+    with atomic_open(path) as f:
+        f.write(png.tobytes())
 
 
 def draw(view: str, labels: bool = False) -> np.ndarray:
