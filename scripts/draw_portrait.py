@@ -16,8 +16,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from solver.actuators import REGION_NAMES  # noqa: E402
-from solver.cache import atomic_open  # noqa: E402
 from solver.facemodel import generic_face  # noqa: E402
+from solver.report import write_png  # noqa: E402
 
 SCALE = 4.0          # px per mm
 MARGIN = 30.0        # mm
@@ -36,11 +36,7 @@ MUSCLE_COLOURS = {"linear": (40, 40, 200), "sphincter": (160, 30, 160), "jaw": (
 
 
 def _save(path: Path, img: np.ndarray) -> None:
-    ok, png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    if not ok:
-        raise RuntimeError(f"could not encode {path.name} as PNG")
-    with atomic_open(path) as f:
-        f.write(png.tobytes())
+    write_png(path, img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
 def draw(view: str, labels: bool = False) -> np.ndarray:

@@ -510,12 +510,13 @@ def _physics_U(model_hash):
         return None, None
 
 
-def write_png(path, img) -> None:
-    """Write a PNG atomically (temporary name + rename)."""
+def write_png(path, img, params=()) -> None:
+    """Write a PNG atomically (temporary name + rename); ``params`` as ``cv2.imencode``'s, e.g.
+    ``[cv2.IMWRITE_PNG_COMPRESSION, 9]``."""
     from .cache import atomic_open
 
     cv2 = _cv2()
-    ok, buf = cv2.imencode(".png", img)
+    ok, buf = cv2.imencode(".png", img, list(params))
     if not ok:
         raise OSError(f"cannot encode {path}")
     with atomic_open(path) as f:
