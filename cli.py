@@ -41,8 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Analyse each VIDEO: place the face (landmarks or automatic), "
                        "track it, recover the 36 muscle actuations, write the outputs.",
                        epilog="Environment: FACSPLUS_QUALITY=fast (default: one analysis pass a "
-                       "frame, faces analysed at up to 200 px) or accurate (two passes, up to 320 px, "
-                       "about 4.5x slower); "
+                       "frame, faces analysed at up to 200 px) or accurate (up to four passes, up to "
+                       "320 px, about 11x slower); "
                        "FACSPLUS_THREADS (OpenCV threads outside the tracking loop); FACSPLUS_CACHE_DIR (model cache).")
     c.add_argument("videos", nargs="+", metavar="VIDEO")
     c.add_argument("--landmarks", metavar="FILE", help="landmark JSON (default with several "
