@@ -9,6 +9,7 @@ environment, Blender as the ``bpy`` module) and ``blender --command facsplus`` (
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import sys
 import time
@@ -151,7 +152,7 @@ def convert_one(video: Path, landmarks_path: Path | None, targets: dict[str, Pat
         timings = result.timings
         if "blend" in targets:
             t0 = time.perf_counter()
-            keyframe_s = write_blend(result, out.temp("blend"), quiet=quiet)
+            keyframe_s = write_blend(result, out.temp("blend"))
             timings["keyframes"] = keyframe_s
             timings["save"] = time.perf_counter() - t0 - keyframe_s
         timings["total"] = timings.get("total", 0.0) + timings.get("keyframes", 0.0) + timings.get("save", 0.0)
@@ -164,9 +165,11 @@ def convert_one(video: Path, landmarks_path: Path | None, targets: dict[str, Pat
             outputs.write_result(out.temp("result"), result, meta)
         if "json" in targets:
             outputs.write_json(out.temp("json"), meta)
+    if not quiet:
+        sys.stderr.write(f"{PROG}: {video.name}: wrote {', '.join(str(p) for p in targets.values())}\n")
 
 
-def write_blend(result, path: Path, quiet: bool = False) -> float:
+def write_blend(result, path: Path) -> float:
     """Build the conversion's scene from an empty factory scene and save it; returns keyframe time."""
     import bpy
 
@@ -178,30 +181,27 @@ def write_blend(result, path: Path, quiet: bool = False) -> float:
     keyframes = time.perf_counter() - t0
     # Saving over the reserved temporary would leave Blender's ".blend1" backup of it behind.
     path.unlink(missing_ok=True)
-    # Blender's "Info: Saved ..." must not mix into a command's stdout (nor appear with --quiet).
-    with _stdout_to_stderr(quiet):
+    # Blender's "Info: Saved ..." must not mix into a command's stdout, and it names the hidden
+    # temporary, not the file the user asked for (convert_one says what it wrote).
+    with _stdout_silenced():
         bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True, check_existing=False)
     return keyframes
 
 
-class _stdout_to_stderr:
-    """Send file descriptor 1 to 2 (or nowhere) for a block (Blender prints from C, beyond
-    ``sys.stdout``)."""
-
-    def __init__(self, discard: bool = False):
-        self.discard = discard
+class _stdout_silenced:
+    """Silence standard output for a block, at file descriptor 1 (Blender prints from C) and at
+    ``sys.stdout`` (operator reports go through Python's, which need not write to descriptor 1)."""
 
     def __enter__(self):
         sys.stdout.flush()
         self._saved = os.dup(1)
-        if self.discard:
-            null = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(null, 1)
-            os.close(null)
-        else:
-            os.dup2(2, 1)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 1)
+        os.close(null)
+        self._saved_stdout, sys.stdout = sys.stdout, io.StringIO()
 
     def __exit__(self, *exc):
+        sys.stdout = self._saved_stdout
         sys.stdout.flush()
         os.dup2(self._saved, 1)
         os.close(self._saved)

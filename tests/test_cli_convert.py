@@ -59,9 +59,14 @@ def test_convert_writes_every_output(main, smile_take, tmp_path, capfd, monkeypa
     out = {k: tmp_path / f"take.{k}" for k in ("blend", "csv", "json", "npz")}
     code = main(["convert", str(video), "--landmarks", str(landmarks), "--out", str(out["blend"]),
                  "--csv", str(out["csv"]), "--json", str(out["json"]), "--result", str(out["npz"])])
-    _, err = capfd.readouterr()
+    stdout, err = capfd.readouterr()
     assert code == 0, err
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in out.values())
+    # stdout stays clean, and the last line names the files written, not Blender's temporary
+    assert stdout == "" and ".tmp" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"facsplus: {Path(video).name}: wrote "), err
+    assert all(str(p) in last for p in out.values()), last
 
     from solver.outputs import csv_header, read_csv
 
