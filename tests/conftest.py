@@ -17,7 +17,9 @@ Two ways in:
 """
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -25,6 +27,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 _SCRATCH = Path(tempfile.mkdtemp(prefix="facsplus_tests_"))
+# Registered before anything imports bpy, so it runs after Blender's own exit handlers (atexit is
+# last in, first out): a run straight through pytest, not `make test`, leaves nothing in /tmp (the
+# built zips, render outputs and caches come to a few hundred MB).  FACSPLUS_KEEP_TEST_SCRATCH=1
+# keeps the folder for a look after a failure.
+if not os.environ.get("FACSPLUS_KEEP_TEST_SCRATCH"):
+    atexit.register(shutil.rmtree, _SCRATCH, ignore_errors=True)
 os.environ.setdefault("BLENDER_USER_RESOURCES", str(_SCRATCH / "blender_user"))
 os.environ.setdefault("FACSPLUS_CACHE_DIR", str(_SCRATCH / "cache"))
 if str(ROOT) not in sys.path:
