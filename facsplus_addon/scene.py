@@ -184,16 +184,39 @@ def camera_object(scene=None):
 
 
 def video_record(scene=None) -> dict | None:
-    """The imported video's ``{path, width, height, fps, frames}`` or None."""
+    """The imported video's ``{path, width, height, fps, frames}`` or None.
+
+    The recorded path is absolute; when that file is gone but the scene's clip resolves (a
+    project folder moved with its .blend, which stores the clip's path relative to itself),
+    ``path`` is the clip's file instead.
+    """
     scene = scene or bpy.context.scene
     rec = scene.get(VIDEO_RECORD)
-    return rec.to_dict() if rec is not None else None
+    if rec is None:
+        return None
+    rec = rec.to_dict()
+    if not os.path.isfile(rec["path"]):
+        for clip in scene_clips(scene):
+            moved = os.path.abspath(bpy.path.abspath(clip.filepath, library=clip.library))
+            if os.path.isfile(moved):
+                rec["path"] = moved
+                break
+    return rec
 
 
 def require_video(scene=None) -> dict:
+    """The video record, after checking that the clip and strip still start on scene frame 1."""
+    scene = scene or bpy.context.scene
     rec = video_record(scene)
     if rec is None:
         raise SceneError("import a video first (FACS+ > Video > Import Video)")
+    moved = [f"the video strip starts on scene frame {s.frame_start:g}" for s in _video_strips(scene)
+             if s.get(ROLE) == "video" and s.frame_start != FRAME_OFFSET]
+    moved += [f"the movie clip starts on scene frame {c.frame_start}" for c in scene_clips(scene)
+              if c.frame_start != FRAME_OFFSET]
+    if moved:
+        raise SceneError(f"{moved[0]}: FACS+ keys video frame i on scene frame i + {FRAME_OFFSET}, "
+                         f"so move it back to frame {FRAME_OFFSET}")
     return rec
 
 
@@ -368,8 +391,31 @@ def _video_strips(scene) -> list:
     return [s for s in se.strips_all if s.get(ROLE) in ("video", "audio")] if se else []
 
 
+def scene_clips(scene) -> list:
+    """The FACS+ movie clips ``scene`` shows: its active clip and its camera's background."""
+    cam = camera_object(scene)
+    shown = [scene.active_clip] + ([bg.clip for bg in cam.data.background_images]
+                                   if cam is not None and cam.type == 'CAMERA' else [])
+    out = []
+    for clip in shown:
+        if clip is not None and clip.get(ROLE) == "clip" and clip not in out:
+            out.append(clip)
+    return out
+
+
+def _remove_scene_clips(scene, clips) -> None:
+    """Remove ``clips`` from ``scene``, and from the file unless another scene shows them."""
+    others = [s for s in bpy.data.scenes if s != scene]
+    for clip in clips:
+        if scene.active_clip == clip:
+            scene.active_clip = None
+        if not any(clip in scene_clips(s) for s in others):
+            bpy.data.movieclips.remove(clip)
+
+
 def remove_video(scene) -> None:
-    """Remove the FACS+ clip, strips, sound and camera of ``scene``."""
+    """Remove the FACS+ clip, strips, sound and camera of ``scene`` (other scenes keep theirs)."""
+    clips = scene_clips(scene)
     _remove_strips(scene, _video_strips(scene))
     cam = camera_object(scene)
     if cam is not None:
@@ -377,10 +423,7 @@ def remove_video(scene) -> None:
         bpy.data.objects.remove(cam)
         if data is not None and data.users == 0:
             bpy.data.cameras.remove(data)
-    for clip in tagged("clip", "movieclips"):
-        if scene.active_clip == clip:
-            scene.active_clip = None
-        bpy.data.movieclips.remove(clip)
+    _remove_scene_clips(scene, clips)
     if VIDEO_RECORD in scene:
         del scene[VIDEO_RECORD]
 
@@ -392,6 +435,7 @@ class VideoSetup:
     movie_strip: object
     sound_strip: object | None
     info: object
+    cleared_result: bool = False     # the scene's result was of the earlier video
 
 
 def import_video(scene, path: str, info=None) -> VideoSetup:
@@ -406,7 +450,8 @@ def import_video(scene, path: str, info=None) -> VideoSetup:
     path = os.path.abspath(info.path)
     audio = has_audio(path)
     with all_or_nothing(scene):
-        old_strips, old_clips = _video_strips(scene), tagged("clip", "movieclips")
+        old_strips, old_clips = _video_strips(scene), scene_clips(scene)
+        old_rec = video_record(scene)
         clip = _tag(bpy.data.movieclips.load(path, check_existing=False), "clip")
         clip.frame_start = FRAME_OFFSET
         se = scene.sequence_editor or scene.sequence_editor_create()
@@ -423,8 +468,11 @@ def import_video(scene, path: str, info=None) -> VideoSetup:
         # The new video is complete: only now drop the earlier one and take the plain names, so
         # a failure above leaves the earlier video in place (all_or_nothing removes the new one).
         _remove_strips(scene, old_strips)
-        for old in old_clips:
-            bpy.data.movieclips.remove(old)
+        _remove_scene_clips(scene, [c for c in old_clips if c != clip])
+        cleared = (old_rec is not None and os.path.abspath(old_rec["path"]) != path
+                   and RESULT_RECORD in scene)
+        if cleared:
+            clear_result(scene)        # it describes the earlier video
         movie.name = VIDEO_STRIP
         if sound is not None:
             sound.name = SOUND_STRIP
@@ -438,7 +486,7 @@ def import_video(scene, path: str, info=None) -> VideoSetup:
         scene.active_clip = clip
         scene[VIDEO_RECORD] = {"path": path, "width": int(info.width), "height": int(info.height),
                                "fps": float(info.fps), "frames": int(info.frames)}
-    return VideoSetup(clip, cam, movie, sound, info)
+    return VideoSetup(clip, cam, movie, sound, info, cleared)
 
 
 def read_video_frame(scene, frame: int) -> np.ndarray:
@@ -489,6 +537,7 @@ def add_face(scene, model, name: str = FACE_NAME):
     verts = model_to_local(model.vertices)
     tris = np.asarray(model.triangles, dtype=np.int64)
     with all_or_nothing(scene):
+        _remove_orphaned_muscle_lines()
         mesh = _tag(bpy.data.meshes.new(name), "face")
         mesh.from_pydata(verts.tolist(), [], tris.tolist())
         mesh.update()
@@ -542,6 +591,16 @@ def _add_muscle_lines(scene, face, model):
     ob.hide_render = True
     ob.hide_select = True
     return ob
+
+
+def _remove_orphaned_muscle_lines() -> None:
+    """Muscle lines whose face was deleted (they cannot be selected, so Delete leaves them)."""
+    for ob in tagged("muscles"):
+        if ob.parent is None or ob.parent.get(ROLE) != "face":
+            data = ob.data
+            bpy.data.objects.remove(ob)
+            if data is not None and data.users == 0:
+                bpy.data.curves.remove(data)
 
 
 def muscle_object(face):
@@ -814,6 +873,9 @@ def bake_action(idblock, name: str, channels: list[tuple[str, int, str]], frames
     frames = np.asarray(frames, dtype=np.float64).ravel()
     values = np.asarray(values, dtype=np.float64).reshape(len(frames), len(channels))
     ad = idblock.animation_data or idblock.animation_data_create()
+    kept = animators_action(idblock)
+    if kept is not None:        # not FACS+'s to delete: a fake user keeps it in the file
+        kept.use_fake_user = True
     action = _tag(bpy.data.actions.new(name), role)
     ad.action = action
     slot = action.slots.new(id_type=idblock.id_type, name=idblock.name)
@@ -831,6 +893,13 @@ def bake_action(idblock, name: str, channels: list[tuple[str, int, str]], frames
         fc.keyframe_points.foreach_set("interpolation", interp)
         fc.update()   # sorts keys and computes handles
     return action
+
+
+def animators_action(idblock):
+    """The action assigned to ``idblock`` if it is not one FACS+ made (the animator's), else None."""
+    ad = idblock.animation_data
+    action = ad.action if ad is not None else None
+    return action if action is not None and action.get(ROLE) not in ("result", "demo") else None
 
 
 def remove_actions(idblock, roles=("result", "demo")) -> None:
@@ -856,6 +925,10 @@ def key_expression_demo(face, names=EXPRESSION_NAMES, *, ramp: int = 10, hold: i
     Returns (action, last_frame).  Uses the same channels as a conversion result, so the demo
     plays through the same drivers.
     """
+    ad = face.animation_data
+    if ad is not None and ad.action is not None and ad.action.get(ROLE) == "result":
+        raise SceneError(f"{face.name} holds an analysis result; Clear Result first (the demo "
+                         "would replace its keys)")
     frames, rows = [], []
     f = start
     zero = np.zeros(len(ACTUATOR_IDS))
@@ -993,6 +1066,14 @@ def write_conversion(scene, result, face=None) -> dict:
                              f"is {rec['width']}x{rec['height']}")
     elif rec is None and not os.path.isfile(path) and not (info.fps > 0 and info.width > 0):
         raise SceneError(f"the result's video is missing and names no size/rate: {path}")
+    elif rec is not None and os.path.abspath(rec["path"]) != path and not os.path.isfile(path):
+        # Its video is not here to import: the scene's must look the same (the file moved).
+        theirs = (int(info.width), int(info.height), int(info.frames), float(info.fps))
+        ours = (int(rec["width"]), int(rec["height"]), int(rec["frames"]), float(rec["fps"]))
+        if theirs[:3] != ours[:3] or abs(theirs[3] - ours[3]) > 1e-3 * ours[3]:
+            raise SceneError(
+                "the result is for a {}x{}, {}-frame, {:g} frames/s video ({}), the scene's is "
+                "{}x{}, {} frames, {:g} frames/s".format(*theirs, os.path.basename(path), *ours))
     with all_or_nothing(scene):
         if path and (rec is None or os.path.abspath(rec["path"]) != path):
             if os.path.isfile(path):
@@ -1114,7 +1195,8 @@ def result_series(scene, face):
     """(frames (T,) video frames, actuations (T, 36), timestamps (T,) s) from the result action.
 
     The keyframes are the conversion's own values (one per analysed frame), so the analysis can
-    run on the scene after the .npz is gone; timestamps are frame / scene rate.
+    run on the scene after the .npz is gone; timestamps are frame / the video's rate (the scene's
+    when no video is recorded), so a changed scene rate does not move the phases.
     """
     from bpy_extras import anim_utils
 
@@ -1136,7 +1218,9 @@ def result_series(scene, face):
             raise SceneError(f"the result curve of {aid} has {co.shape[0]} keys, not {frames.shape[0]}")
         columns.append(co[:, 1])
     video_frames = np.rint(frames).astype(np.int64) - FRAME_OFFSET
-    fps = scene.render.fps / scene.render.fps_base
+    rec = video_record(scene)
+    fps = float(rec["fps"]) if rec is not None and rec.get("fps", 0) > 0 else (
+        scene.render.fps / scene.render.fps_base)
     return video_frames, np.stack(columns, axis=1).astype(np.float64), video_frames / fps
 
 

@@ -48,14 +48,27 @@ def _reset_ui(scene, status: str = "") -> None:
         settings.status = status
 
 
-def apply_result(context, result) -> dict:
+def kept_action_note(face) -> str | None:
+    """Before FACS+ assigns its action to ``face``: what it does with the animator's own one."""
+    action = scene_io.animators_action(face) if face is not None else None
+    if action is None:
+        return None
+    return (f"FACS+: your action '{action.name}' is no longer assigned to {face.name}; "
+            "it is kept in the file (fake user)")
+
+
+def apply_result(context, result, operator=None) -> dict:
     """Main thread: write a finished conversion into the scene (replacing an earlier one)."""
     scene = context.scene
-    timings = scene_io.write_conversion(scene, result, face=scene_io.face_object(scene))
+    face = scene_io.face_object(scene)
+    note = kept_action_note(face)
+    timings = scene_io.write_conversion(scene, result, face=face)
     status = f"{len(result.frames)} frames analysed, {result.frames_failed} failed"
     if result.ended_early:
         status += f"; the video stopped decoding after frame {int(result.frames[-1])}"
     _reset_ui(scene, status)
+    if note is not None and operator is not None:
+        operator.report({'WARNING'}, note)
     return timings
 
 
@@ -90,7 +103,7 @@ class FACSPLUS_OT_analyze(bpy.types.Operator):
         inputs = conversion_inputs(context.scene)
         result = run_conversion(inputs["video_path"], inputs["landmarks"], inputs["start"],
                                 inputs["end"])
-        apply_result(context, result)
+        apply_result(context, result, self)
         self.report({'INFO'}, f"FACS+: {len(result.frames)} frames analysed")
         return {'FINISHED'}
 
@@ -140,7 +153,7 @@ class FACSPLUS_OT_analyze(bpy.types.Operator):
         status, value = outcome
         if status == "ok":
             try:
-                apply_result(context, value)
+                apply_result(context, value, self)
             except Exception as exc:  # noqa: BLE001 - never leave a modal run half-finished
                 if not isinstance(exc, user_errors()):
                     traceback.print_exc()
@@ -176,7 +189,7 @@ class FACSPLUS_OT_load_result(bpy.types.Operator, ImportHelper):
         # a CSV holds no mesh: with the video's size the face is refitted from its neutral row
         size = (rec["width"], rec["height"]) if rec is not None else None
         result = load_result(self.filepath, image_size=size)
-        apply_result(context, result)
+        apply_result(context, result, self)
         self.report({'INFO'}, f"FACS+: {len(result.frames)} frames from "
                               f"{bpy.path.basename(self.filepath)}")
         return {'FINISHED'}

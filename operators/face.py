@@ -21,7 +21,8 @@ def _video_size(scene) -> tuple[int, int]:
 def _select_only(context, objects) -> None:
     view_layer = context.view_layer
     for ob in view_layer.objects:
-        ob.select_set(False)
+        if ob is not None:      # an object removed in this operator may still have a base
+            ob.select_set(False)
     for ob in objects:
         if view_layer.objects.get(ob.name) is not None:
             ob.select_set(True)
@@ -93,6 +94,10 @@ def placed_landmarks(scene):
 
     size = _video_size(scene)
     data = scene_io.read_landmark_empties(scene)
+    placed_on = data["image_size"]
+    if placed_on is not None and tuple(placed_on) != tuple(size):
+        raise scene_io.SceneError(f"the landmarks were placed on a {placed_on[0]}x{placed_on[1]} "
+                                  f"video, this one is {size[0]}x{size[1]}: Place Landmarks again")
     data["image_size"] = list(size)      # the empties' pixels are on the imported video
     return parse_landmarks(data, size, source="placed landmarks")
 

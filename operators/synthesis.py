@@ -83,10 +83,15 @@ class FACSPLUS_OT_key_expressions(bpy.types.Operator):
         if face.data.shape_keys is None or not any(
                 kb.name.startswith(scene_io.KEY_PREFIX) for kb in face.data.shape_keys.key_blocks):
             raise scene_io.SceneError("no muscle shape keys yet: run Synthesize first")
+        from .analysis import kept_action_note
+
+        note = kept_action_note(face)
         with scene_io.all_or_nothing(scene):
             action, last = scene_io.key_expression_demo(face, start=scene.frame_start)
             if scene_io.video_record(scene) is None:
                 scene.frame_end = last
+        if note is not None:
+            self.report({'WARNING'}, note)
         self.report({'INFO'}, f"FACS+: action '{action.name}', frames {scene.frame_start}–{last}")
         return {'FINISHED'}
 

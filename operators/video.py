@@ -39,7 +39,9 @@ class FACSPLUS_OT_import_video(bpy.types.Operator, ImportHelper):
         show_camera_view(context, setup.clip)
         info = setup.info
         self.report({'INFO'}, f"FACS+: {info.width}x{info.height}, {info.fps:g} frames/s, "
-                              f"{info.frames} frames" + (", with sound" if setup.sound_strip else ""))
+                              f"{info.frames} frames" + (", with sound" if setup.sound_strip else "")
+                              + ("; the earlier video's result was removed" if setup.cleared_result
+                                 else ""))
         return {'FINISHED'}
 
 

@@ -754,3 +754,106 @@ def test_calibrated_conversion_reproduces_its_landmarks_from_blend_npz_and_csv(
     with_json = pipeline.load_result(outs["csv"])
     np.testing.assert_allclose(with_json.muscle_responses, pipeline.load_result(outs["npz"]).muscle_responses,
                                atol=1e-4)      # mm (the JSON rounds the shifts to 6 decimals)
+
+
+# ---------------------------------------------------------------------------------------------
+# What an animator has in the scene is not lost or misread
+# ---------------------------------------------------------------------------------------------
+def test_expression_demo_refuses_to_replace_an_analysis_result(empty_scene, addon, model, physics,
+                                                               clip):
+    import bpy
+
+    sio = scene_io(addon)
+    sio.write_conversion(bpy.context.scene, synthetic_result(model, physics, clip, seed=9))
+    bpy.context.view_layer.update()
+    before = sio.scene_state()
+    with pytest.raises(RuntimeError, match="holds an analysis result; Clear Result first"):
+        bpy.ops.facsplus.key_expressions()
+    assert sio.scene_state() == before
+    assert bpy.ops.facsplus.clear_result() == {'FINISHED'}
+    assert bpy.ops.facsplus.key_expressions() == {'FINISHED'}
+
+
+def test_the_animators_own_action_is_kept_in_the_file(empty_scene, addon, model, physics, clip,
+                                                      tmp_path):
+    import bpy
+
+    sio = scene_io(addon)
+    bpy.ops.facsplus.import_video(filepath=str(clip))
+    bpy.ops.facsplus.add_face()
+    face = sio.face_object()
+    face.keyframe_insert("location", frame=1)
+    mine = face.animation_data.action
+    mine.name = "my hand keys"
+    assert "my hand keys" in analysis_ops(addon).kept_action_note(face)
+    sio.write_conversion(bpy.context.scene, synthetic_result(model, physics, clip, seed=10),
+                         face=face)
+    assert face.animation_data.action.name == sio.RESULT_ACTION
+    assert analysis_ops(addon).kept_action_note(face) is None      # FACS+'s own: no note
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "shot.blend"))
+    kept = bpy.data.actions.get("my hand keys")
+    assert kept is not None and kept.use_fake_user and len(kept.layers[0].strips[0]
+                                                          .channelbags[0].fcurves) == 3
+
+
+def test_a_result_for_another_video_is_refused(empty_scene, addon, model, physics, clip, tmp_path):
+    """The result's video is not on this machine: the scene's video must have its size, length and
+    rate (the same file moved), else nothing is written."""
+    import dataclasses
+
+    import bpy
+
+    sio = scene_io(addon)
+    bpy.ops.facsplus.import_video(filepath=str(clip))
+    result = synthetic_result(model, physics, clip, seed=11)
+    result.video = dataclasses.replace(result.video, path=str(tmp_path / "elsewhere" / "take.mp4"))
+    other = synthetic_result(model, physics, clip, seed=11)
+    other.video = dataclasses.replace(result.video, frames=N_FRAMES + 30, fps=30.0)
+    before = sio.scene_state()
+    with pytest.raises(sio.SceneError, match=f"is for a {W}x{H}, {N_FRAMES + 30}-frame, 30 "):
+        sio.write_conversion(bpy.context.scene, other)
+    assert sio.scene_state() == before
+    sio.write_conversion(bpy.context.scene, result)       # the same video, moved: accepted
+    assert sio.RESULT_RECORD in bpy.context.scene
+
+
+def test_importing_another_video_removes_the_earlier_videos_result(empty_scene, addon, model,
+                                                                   physics, clip, tmp_path):
+    import bpy
+
+    sio = scene_io(addon)
+    scene = bpy.context.scene
+    sio.write_conversion(scene, synthetic_result(model, physics, clip, seed=12))
+    assert bpy.ops.facsplus.recognize() == {'FINISHED'}
+    other = media.write_clip(tmp_path / "other.mp4", media.textured_frames(8, (W, H)), FPS)
+    assert bpy.ops.facsplus.import_video(filepath=str(other)) == {'FINISHED'}
+    face = sio.face_object(scene)
+    assert sio.RESULT_RECORD not in scene and sio.RECOGNITION_RECORD not in scene
+    assert not list(scene.timeline_markers) and face.animation_data.action is None
+    assert not [a for a in bpy.data.actions if a.get(sio.ROLE) == "result"]
+    assert all(face[f"facsplus_act_{a}"] == 0.0 for a in ACTUATOR_IDS)
+
+
+def test_recognize_times_the_phases_by_the_videos_rate(empty_scene, addon, model, physics, clip90):
+    import bpy
+
+    sio = scene_io(addon)
+    scene = bpy.context.scene
+    sio.write_conversion(scene, synthetic_result(model, physics, clip90, first=0, last=89,
+                                                 actuations=smile_actuations()))
+    from bpy_extras import anim_utils
+
+    def phases():
+        face = sio.face_object(scene)
+        cbag = anim_utils.animdata_get_channelbag_for_assigned_slot(face.animation_data)
+        fits = {fc.data_path: [tuple(k.co) for k in fc.keyframe_points] for fc in cbag.fcurves
+                if fc.data_path.startswith('["facsplus_fit_')}
+        return sorted((m.name, m.frame) for m in scene.timeline_markers), fits
+
+    assert bpy.ops.facsplus.recognize() == {'FINISHED'}
+    before = phases()
+    assert before[0] and before[1]
+    scene.render.fps, scene.render.fps_base = 60, 1.0      # the animator retimes the scene
+    assert bpy.ops.facsplus.recognize() == {'FINISHED'}
+    assert phases() == before

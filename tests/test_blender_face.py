@@ -392,3 +392,38 @@ def test_degenerate_landmarks_are_refused_by_fit(empty_scene, addon, clips):
     text = str(err.value).strip()
     assert text.startswith("Error: FACS+: ") and "\n" not in text and "internal" not in text, text
     assert sio.scene_state() == before
+
+
+def test_deleting_the_face_leaves_no_second_set_of_muscle_lines(empty_scene, addon):
+    """The muscle lines cannot be selected (clicks go to the face), so deleting the face leaves
+    them behind; the next face removes them."""
+    import bpy
+
+    sio = scene_io(addon)
+    bpy.ops.facsplus.add_face()
+    bpy.ops.object.select_all(action='SELECT')
+    bpy.ops.object.delete()
+    assert [o.name for o in sio.tagged("muscles")] == [sio.MUSCLES_NAME]   # left behind
+    assert bpy.ops.facsplus.add_face() == {'FINISHED'}
+    lines = sio.tagged("muscles")
+    assert len(lines) == 1 and lines[0].parent == sio.face_object()
+    assert lines[0].name == sio.MUSCLES_NAME and len(bpy.data.curves) == 1
+
+
+def test_landmarks_placed_on_another_video_are_refused(empty_scene, addon, clips, tmp_path):
+    import bpy
+
+    sio = scene_io(addon)
+    _imported(clips)
+    bpy.ops.facsplus.place_landmarks()
+    small = media.write_clip(tmp_path / "small.mp4", media.textured_frames(N, (160, 120)))
+    bpy.ops.facsplus.import_video(filepath=str(small))
+    before = sio.scene_state()
+    for op, kwargs in (("fit_face", {}), ("export_landmarks", {"filepath": str(tmp_path / "l.json")}),
+                       ("analyze", {})):
+        with pytest.raises(RuntimeError, match=f"placed on a {W}x{H} video, this one is 160x120: "
+                                               "Place Landmarks again"):
+            getattr(bpy.ops.facsplus, op)(**kwargs)
+    assert sio.scene_state() == before and not (tmp_path / "l.json").exists()
+    assert bpy.ops.facsplus.place_landmarks() == {'FINISHED'}
+    assert bpy.ops.facsplus.fit_face() == {'FINISHED'}

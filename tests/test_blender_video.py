@@ -274,3 +274,62 @@ def test_scene_frame_shows_video_frame_minus_one(empty_scene, addon, tmp_path):
         x = np.flatnonzero(shown[120] > 150)
         video_frame = round((x.mean() - 20) / 28)
         assert video_frame == scene_frame - 1
+
+
+def test_importing_in_one_scene_keeps_another_scenes_video(empty_scene, addon, media_dir):
+    import bpy
+
+    sio = scene_io(addon)
+    shot_a = bpy.context.scene
+    bpy.ops.facsplus.import_video(filepath=str(media_dir / "face.mp4"))
+    clip_a = shot_a.active_clip
+    shot_b = bpy.data.scenes.new("Shot B")
+    bpy.context.window.scene = shot_b
+    assert bpy.ops.facsplus.import_video(filepath=str(media_dir / "other.mp4")) == {'FINISHED'}
+    assert shot_a.active_clip == clip_a and sio.scene_clips(shot_a) == [clip_a]
+    assert shot_b.active_clip != clip_a and len(bpy.data.movieclips) == 2
+    sio.remove_video(shot_b)                 # removes only B's clip
+    assert list(bpy.data.movieclips) == [clip_a] and shot_a.active_clip == clip_a
+
+
+def test_a_moved_video_strip_is_reported_not_misread(empty_scene, addon, media_dir):
+    """Video frame i is scene frame i + 1 (DESIGN.md): a strip moved along the timeline would
+    have FACS+ read and key other frames than the animator sees, so the steps say so instead."""
+    import bpy
+
+    sio = scene_io(addon)
+    bpy.ops.facsplus.import_video(filepath=str(media_dir / "face.mp4"))
+    sc = bpy.context.scene
+    sc.sequence_editor.strips_all[sio.VIDEO_STRIP].frame_start = 101
+    sc.frame_current = 101
+    before = sio.scene_state()
+    for op in ("place_landmarks", "analyze"):
+        with pytest.raises(RuntimeError, match="video strip starts on scene frame 101: .*move it "
+                                               "back to frame 1"):
+            getattr(bpy.ops.facsplus, op)()
+    assert sio.scene_state() == before
+    sc.sequence_editor.strips_all[sio.VIDEO_STRIP].frame_start = 1
+    sc.active_clip.frame_start = 5
+    with pytest.raises(RuntimeError, match="movie clip starts on scene frame 5"):
+        bpy.ops.facsplus.place_landmarks()
+
+
+def test_a_project_folder_moved_with_its_video_still_finds_it(empty_scene, addon, media_dir,
+                                                              tmp_path):
+    """The .blend stores the clip relative to itself; the FACS+ record's absolute path is then
+    stale, and the clip's resolved file is the video."""
+    import shutil
+
+    import bpy
+
+    sio = scene_io(addon)
+    project = tmp_path / "projA"
+    project.mkdir()
+    shutil.copy(media_dir / "face.mp4", project / "take.mp4")
+    bpy.ops.facsplus.import_video(filepath=str(project / "take.mp4"))
+    bpy.ops.wm.save_as_mainfile(filepath=str(project / "shot.blend"), relative_remap=True)
+    assert bpy.context.scene.active_clip.filepath.startswith("//")
+    shutil.move(project, tmp_path / "projB")
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "projB" / "shot.blend"))
+    assert sio.video_record()["path"] == str(tmp_path / "projB" / "take.mp4")
+    assert bpy.ops.facsplus.place_landmarks() == {'FINISHED'}
