@@ -224,6 +224,9 @@ def _convert(args) -> int:
         quality_preset()            # a bad $FACSPLUS_QUALITY is a usage error, before any work
     except QualityError as exc:
         raise UsageError(str(exc)) from None
+    for flag, value in (("--start", args.start), ("--end", args.end)):
+        if value is not None and value < 0:
+            raise UsageError(f"{flag} {value}: frames are numbered from 0")
     videos = [Path(v) for v in args.videos]
     several = len(videos) > 1
     if not (args.out or args.csv or args.json or args.result or args.out_dir):

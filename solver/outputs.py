@@ -5,6 +5,7 @@ beside its target; :class:`OutputSet` renames all of them only when every one ha
 """
 from __future__ import annotations
 
+import errno
 import io
 import json
 import os
@@ -117,10 +118,18 @@ class OutputSet:
         self._temps: dict[str, Path] = {}
 
     def temp(self, kind: str) -> Path:
+        """The temporary beside ``kind``'s target.  An ``OSError`` names the target (the file
+        the user asked for), not the hidden temporary."""
         if kind not in self._temps:
             target = self.targets[kind]
-            fd, name = mkstemp_default_mode(prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}",
-                                          dir=target.parent)
+            if target.is_dir():
+                raise IsADirectoryError(errno.EISDIR, "it is a folder; give a file name",
+                                        str(target))
+            try:
+                fd, name = mkstemp_default_mode(prefix=f".{target.stem}.",
+                                                suffix=f".tmp{target.suffix}", dir=target.parent)
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror, str(target)) from None
             os.close(fd)
             self._temps[kind] = Path(name)
         return self._temps[kind]
@@ -134,6 +143,10 @@ class OutputSet:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
+        if isinstance(exc, OSError) and exc.filename:   # (a write failed: name the user's file)
+            for kind, tmp in self._temps.items():
+                if os.path.abspath(str(exc.filename)) == os.path.abspath(tmp):
+                    exc.filename = str(self.targets[kind])
         if exc_type is None:
             for kind, tmp in self._temps.items():
                 os.replace(tmp, self.targets[kind])

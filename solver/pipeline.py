@@ -372,6 +372,9 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
         raise PlacementError(f"landmarks are for a {landmarks.image_size[0]}x{landmarks.image_size[1]}"
                              f" image but the video is {video.width}x{video.height}")
     first = landmarks.frame
+    if first > last:
+        raise PlacementError(f"the landmarks are placed on frame {first}, past the video's last "
+                             f"frame {last}")
     start = first if start is None else int(start)
     if start < first:
         raise PlacementError(f"--start {start} is before the landmark frame {first}")

@@ -113,6 +113,21 @@ def test_bad_landmarks_exit_2(main, capfd, clip, tmp_path, mutate, needle):
     assert not (tmp_path / "a.csv").exists()
 
 
+@pytest.mark.parametrize("flag", ["--start", "--end"])
+def test_a_negative_frame_is_a_usage_error(main, capfd, clip, tmp_path, flag):
+    code, _, err = run(main, capfd, "convert", clip, flag, "-5", "--csv", tmp_path / "a.csv")
+    assert code == 2 and f"{flag} -5: frames are numbered from 0" in one_line(err)
+    assert not list(tmp_path.iterdir())
+
+
+def test_landmarks_past_the_last_frame(main, capfd, clip, tmp_path):
+    late = _landmarks(tmp_path, lambda d: d.__setitem__("frame", 500))
+    code, _, err = run(main, capfd, "convert", clip, "--landmarks", late, "--csv", tmp_path / "a.csv")
+    assert code == 2 and ("landmarks are placed on frame 500, past the video's last frame 7"
+                          in one_line(err))
+    assert not (tmp_path / "a.csv").exists()
+
+
 def test_malformed_and_missing_landmark_files(main, capfd, clip, tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text("{ nope")
@@ -127,7 +142,15 @@ def test_unwritable_output_exit_5(main, capfd, clip, tmp_path):
     code, _, err = run(main, capfd, "convert", clip, "--landmarks", _landmarks(tmp_path),
                        "--csv", tmp_path / "no_such_dir" / "a.csv")
     assert code == 5, err
-    one_line(err)
+    line = one_line(err)    # it names the file asked for, not the hidden temporary beside it
+    assert str(tmp_path / "no_such_dir" / "a.csv") in line and ".tmp" not in line
+    (tmp_path / "a_folder.csv").mkdir()
+    code, _, err = run(main, capfd, "convert", clip, "--landmarks", _landmarks(tmp_path),
+                       "--csv", tmp_path / "a_folder.csv", "--json", tmp_path / "a.json")
+    line = one_line(err)
+    assert code == 5 and f"{tmp_path / 'a_folder.csv'}: it is a folder" in line
+    assert not (tmp_path / "a.json").exists() and sorted(p.name for p in tmp_path.iterdir()) == [
+        "a_folder.csv", "take.landmarks.json"]
     code, _, err = run(main, capfd, "convert", clip, "--out-dir", tmp_path / "missing_dir")
     assert code == 5 and "does not exist" in one_line(err)
 
