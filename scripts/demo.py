@@ -69,7 +69,10 @@ def render_preview(blend: Path, video: Path, out_mp4: Path, out_png: Path, every
     import bpy
     import cv2
 
-    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    from facsplus.cli import _stdout_silenced
+
+    with _stdout_silenced():        # Blender's "Read blend" and one "Saved" line per frame
+        bpy.ops.wm.open_mainfile(filepath=str(blend))
     scene = bpy.context.scene
     scene.render.engine = "BLENDER_WORKBENCH"
     scene.display.shading.light = "STUDIO"
@@ -94,7 +97,8 @@ def render_preview(blend: Path, video: Path, out_mp4: Path, out_png: Path, every
     for i in range(0, len(inputs), every):
         scene.frame_set(i + 1)
         scene.render.filepath = str(tmp)
-        bpy.ops.render.render(write_still=True)
+        with _stdout_silenced():
+            bpy.ops.render.render(write_still=True)
         synth = cv2.imread(str(tmp))
         synth = cv2.resize(synth, (inputs[i].shape[1], inputs[i].shape[0]))
         crop = lambda img: cv2.resize(img[y0:y1, x0:x1], None, fx=zoom, fy=zoom, interpolation=cv2.INTER_CUBIC)
