@@ -138,7 +138,7 @@ def convert_one(video: Path, landmarks_path: Path | None, targets: dict[str, Pat
 
     info = probe_video(video)
     landmarks = lm_io.load_landmarks(landmarks_path, info.image_size) if landmarks_path else None
-    if landmarks is None and not quiet:
+    if landmarks is None:       # (DESIGN.md: one line says so; not progress, so --quiet keeps it)
         sys.stderr.write(f"{PROG}: {video.name}: no landmarks given, placing the face "
                          f"automatically on frame {start or 0}\n")
     with outputs.OutputSet(targets) as out:

@@ -192,6 +192,15 @@ def test_several_videos_use_landmarks_beside_them(main, smile_take, tmp_path, ca
         f"{s}.{e}" for s in "ab" for e in ("blend", "csv", "json", "npz"))
 
 
+def test_automatic_placement_says_so_even_when_quiet(main, smile_take, tmp_path, capfd):
+    video, _, _ = smile_take
+    assert main(["convert", str(video), "--csv", str(tmp_path / "a.csv"), "--end", "3",
+                 "--quiet"]) == 0
+    lines = [l for l in capfd.readouterr().err.splitlines() if l.strip()]
+    assert lines == ["facsplus: take.mp4: no landmarks given, placing the face automatically on "
+                     "frame 0"]
+
+
 def test_no_face_without_landmarks_exit_4(main, tmp_path, capfd):
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 255, (120, 160, 3), dtype=np.uint8) for _ in range(4)]
