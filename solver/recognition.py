@@ -169,12 +169,13 @@ def _model_hash() -> str | None:
 
 def train(samples: Iterable[tuple], *, options: FeatureOptions = FeatureOptions(),
           fps: float = 30.0, source: str = "", model_hash: str | None = None,
-          quality: str | None = None) -> dict:
+          quality: str | None = None, names: list[str] | None = None) -> dict:
     """Build a database from ``(actuations, label, subject[, timestamps])`` samples (§7.2).
 
     Each sample's dominant event gives one feature; a class mean is the normalised mean of its
     features.  Labels must be expression-library names (DESIGN.md).  ``quality``: the analysis
     preset the samples were converted with (``recognize`` converts videos with the same one).
+    ``names``: what an error calls each sample (default ``sample <i> (<label>, <subject>)``).
     """
     feats: dict[str, list[np.ndarray]] = {}
     subjects: set[str] = set()
@@ -191,7 +192,8 @@ def train(samples: Iterable[tuple], *, options: FeatureOptions = FeatureOptions(
                                 f"{', '.join(EXPRESSION_NAMES)}")
         a = np.asarray(a, dtype=np.float64)
         ts = s[3] if len(s) == 4 else np.arange(a.shape[0]) / fps
-        f, _ = clip_feature(a, ts, options, name=f"sample {i} ({label}, {subject})")
+        f, _ = clip_feature(a, ts, options,
+                            name=names[i] if names else f"sample {i} ({label}, {subject})")
         feats.setdefault(label, []).append(f)
         subjects.add(str(subject))
         n += 1
@@ -429,6 +431,7 @@ def train_command(list_csv, out_db, *, convert: Callable | None = None, temporal
         # (results of unknown or mixed presets: the database cannot say which one to match)
         db = train(samples, options=FeatureOptions(temporal=temporal), model_hash=mh,
                    quality=qualities.pop() if len(qualities) == 1 else None,
+                   names=[f"{row['video']} (line {row['line']}, {row['label']})" for row in rows],
                    source=f"trained with 'facsplus train' from {Path(list_csv).name} "
                           f"({len(samples)} clips)")
         save_db(db, out_db)

@@ -167,7 +167,8 @@ def test_train_command_from_results_and_videos(subjects, tmp_path):
     (tmp_path / "flat.csv").write_text("video,landmarks,label,subject\nflat.npz,,smile,s1\n")
     err = io.StringIO()
     assert rc.train_command(tmp_path / "flat.csv", tmp_path / "db3.json", stderr=err) == 1
-    assert "no expression event found" in err.getvalue()
+    assert err.getvalue().startswith(f"facsplus train: {tmp_path / 'flat.npz'} (line 2, smile): "
+                                     "no expression event found")
 
 
 def test_recognize_command_json_and_text(subjects, tmp_path):
