@@ -605,7 +605,12 @@ def load_result(path, image_size=None) -> ConversionResult:
     try:
         cols = read_csv(path)
     except (OSError, ValueError) as exc:
-        raise ResultFileError(f"{os.path.basename(path)}: not a FACS+ result ({exc})") from None
+        name = os.path.basename(path)
+        why = str(exc).removeprefix(f"{name}: ")          # (read_csv names the file itself)
+        if why.startswith("not a FACS+ CSV"):
+            raise ResultFileError(f"{name}: not a FACS+ result .npz or CSV"
+                                  f"{why.removeprefix('not a FACS+ CSV')}") from None
+        raise ResultFileError(f"{name}: not a FACS+ result ({why})") from None
     T = len(cols["frame"])
     acts = np.column_stack([cols[f"act_{a}"] for a in ACTUATOR_IDS])
     lms = np.stack([np.column_stack([cols[f"lm_{nm}_x"], cols[f"lm_{nm}_y"]]) for nm in LANDMARK_NAMES], 1)

@@ -68,7 +68,9 @@ def _open(path: str) -> cv2.VideoCapture:
         cv2.setLogLevel(previous)
     if not cap.isOpened():
         cap.release()
-        raise VideoError(f"not a readable video: {path}")
+        # (a file that went away after the probe is named as the probe names it)
+        raise VideoError(f"{'not a readable video' if os.path.exists(path) else 'no such file'}: "
+                         f"{path}")
     # A phone's portrait take is stored landscape with a rotation in its metadata.  Blender shows
     # it rotated, so the frames (and the size the probe reports) must be too, or landmarks placed
     # on the clip in Blender would not match the frames analysed.

@@ -381,7 +381,8 @@ def test_load_result_bad_file_changes_nothing(empty_scene, addon, tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not an archive")
     (tmp_path / "junk.csv").write_text("frame,timestamp\n0,0\n")
     for name, message in (("junk.npz", "not a FACS\\+ result archive"),
-                          ("junk.csv", "not a FACS\\+ result"),
+                          ("junk.csv", "junk.csv: not a FACS\\+ result .npz or CSV \\(no column "
+                                       "success\\)$"),
                           ("missing.npz", "no such result file")):
         before = sio.scene_state()
         with pytest.raises(RuntimeError, match=message):
@@ -685,8 +686,9 @@ def test_analyze_a_video_that_went_missing_changes_nothing(empty_scene, addon, t
     bpy.ops.facsplus.import_video(filepath=str(moved))
     shutil.move(moved, tmp_path / "elsewhere.mp4")
     before = sio.scene_state()
-    with pytest.raises(RuntimeError, match="no such file"):
-        bpy.ops.facsplus.analyze()
+    for op in ("analyze", "place_landmarks"):       # the one message, whichever step finds it
+        with pytest.raises(RuntimeError, match=f"FACS\\+: no such file: {moved}"):
+            getattr(bpy.ops.facsplus, op)()
     assert sio.scene_state() == before
 
 
