@@ -37,10 +37,21 @@ class FACSPLUS_PG_settings(bpy.types.PropertyGroup):
                                  description="First video frame to report (0-based)")
     end: bpy.props.IntProperty(name="End", default=0, min=0,
                                description="Last video frame to analyze, inclusive (0-based)")
+    # The state of a run in progress.  A .blend saved during a run stores it like any scene
+    # property (SKIP_SAVE concerns operator presets only); ``reset_run_state`` clears it on load.
     progress: bpy.props.FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0,
-                                      subtype='FACTOR', options={'SKIP_SAVE'})
-    status: bpy.props.StringProperty(name="Status", default="", options={'SKIP_SAVE'})
-    running: bpy.props.BoolProperty(name="Running", default=False, options={'SKIP_SAVE'})
+                                      subtype='FACTOR')
+    status: bpy.props.StringProperty(name="Status", default="")
+    running: bpy.props.BoolProperty(name="Running", default=False)
+
+
+@bpy.app.handlers.persistent
+def reset_run_state(*_args) -> None:
+    """``load_post``: no analysis runs in a file just opened, whatever state it was saved in."""
+    for scene in bpy.data.scenes:
+        settings = getattr(scene, "facsplus", None)
+        if settings is not None and settings.running:
+            settings.running, settings.progress, settings.status = False, 0.0, ""
 
 
 def default_cache_dir() -> str:
@@ -57,7 +68,7 @@ def apply_preferences(prefs=None) -> None:
     if prefs is None:
         addon = bpy.context.preferences.addons.get(ADDON_ID)
         prefs = addon.preferences if addon is not None else None
-    folder = bpy.path.abspath(prefs.cache_dir) if prefs is not None and prefs.cache_dir else ""
+    folder = _absolute_folder(prefs.cache_dir) if prefs is not None and prefs.cache_dir else ""
     try:
         cache.set_default_cache_dir(folder or default_cache_dir())
     except Exception:  # no user folder (e.g. a read-only install): fall back to ~/.cache
@@ -66,7 +77,19 @@ def apply_preferences(prefs=None) -> None:
         pipeline.set_preferences(quality=prefs.quality, threads=int(prefs.threads))
 
 
+def _absolute_folder(path: str) -> str:
+    """A preference is no file's: ``~`` and a relative (or blend-relative ``//``) folder are made
+    absolute once, so the cache does not move with the working directory or the open file."""
+    path = os.path.expanduser(path)
+    if path.startswith("//"):
+        path = bpy.path.abspath(path)       # the open .blend's folder, or relative if unsaved
+    return os.path.abspath(path)
+
+
 def _update(self, context):
+    if self.cache_dir and self.cache_dir != _absolute_folder(self.cache_dir):
+        self.cache_dir = _absolute_folder(self.cache_dir)     # (runs this update once more)
+        return
     apply_preferences(self)
 
 
@@ -109,11 +132,15 @@ CLASSES = (FACSPLUS_PG_settings, FACSPLUS_AP_preferences)
 
 def register():
     bpy.types.Scene.facsplus = bpy.props.PointerProperty(type=FACSPLUS_PG_settings)
+    if reset_run_state not in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.append(reset_run_state)
     apply_preferences()
 
 
 def unregister():
     from ..solver import pipeline
 
+    if reset_run_state in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(reset_run_state)
     pipeline.clear_preferences()
     del bpy.types.Scene.facsplus

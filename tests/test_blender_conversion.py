@@ -406,6 +406,12 @@ def test_preferences_set_cache_folder_threads_and_quality(addon, tmp_path, monke
     assert default.is_dir() and Path(os.environ["BLENDER_USER_RESOURCES"]) in default.parents
     prefs.cache_dir = str(tmp_path / "mycache")
     assert cache.cache_dir() == tmp_path / "mycache"
+    # a relative folder is made absolute once, not followed as the working directory changes
+    monkeypatch.chdir(tmp_path)
+    prefs.cache_dir = "relcache"
+    assert prefs.cache_dir == str(tmp_path / "relcache") == str(cache.cache_dir())
+    monkeypatch.chdir(tmp_path / "mycache")
+    assert cache.cache_dir() == tmp_path / "relcache"
     prefs.cache_dir = ""
     assert cache.cache_dir() == default
     import cv2
@@ -433,6 +439,22 @@ def test_preferences_set_cache_folder_threads_and_quality(addon, tmp_path, monke
     monkeypatch.delenv("FACSPLUS_QUALITY")
     prefs.quality = "fast"
     assert pipeline.quality_preset()[0] == "fast" and "FACSPLUS_QUALITY" not in os.environ
+
+
+def test_a_file_saved_during_analyze_opens_ready_to_analyze(empty_scene, addon, clip, tmp_path):
+    """Ctrl-S while the worker runs saves the run's state with the scene; the opened file has no
+    run, so it must show Analyze, not a progress bar nothing will end."""
+    import bpy
+
+    bpy.ops.facsplus.import_video(filepath=str(clip))
+    settings = bpy.context.scene.facsplus
+    settings.running, settings.progress, settings.status = True, 0.4, "frame 4/10"
+    assert not bpy.ops.facsplus.analyze.poll()
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "during.blend"))
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "during.blend"))
+    settings = bpy.context.scene.facsplus
+    assert (settings.running, settings.progress, settings.status) == (False, 0.0, "")
+    assert bpy.ops.facsplus.analyze.poll()
 
 
 def test_load_result_applies_shell_outputs(empty_scene, addon, clip, model, tmp_path):

@@ -61,9 +61,13 @@ _COMMON = textwrap.dedent(r'''
                 for p in cls.bl_rna.properties:
                     if "facsplus" in p.identifier.lower():
                         props.append(name + "." + p.identifier)
+        handlers = sorted(f"{kind}:{f.__name__}" for kind in dir(bpy.app.handlers)
+                          if isinstance(getattr(bpy.app.handlers, kind), list)
+                          for f in getattr(bpy.app.handlers, kind)
+                          if (getattr(f, "__module__", "") or "").startswith(PKG))
         return {
             "types": sorted(types), "operators": sorted(ops), "panels": sorted(panels),
-            "rna_props": sorted(props),
+            "rna_props": sorted(props), "handlers": handlers,
             "ops_namespace": sorted(dir(bpy.ops.facsplus)),
             "enabled": PKG in bpy.context.preferences.addons,
             "site_packages": sorted(os.listdir(SITE)) if os.path.isdir(SITE) else [],
@@ -257,10 +261,11 @@ def test_disable_and_reenable_twice_leaves_nothing_behind(cycle):
     report, _, _ = cycle
     states = report["states"]
     before, first = states["before"], states["enabled-0"]
+    assert first["handlers"] == ["load_post:reset_run_state"] and before["handlers"] == []
     for i in (1, 2):
         off, on = states[f"disabled-{i}"], states[f"enabled-{i}"]
         assert not off["enabled"] and on["enabled"]
-        for key in ("types", "operators", "panels", "rna_props", "ops_namespace"):
+        for key in ("types", "operators", "panels", "rna_props", "ops_namespace", "handlers"):
             assert off[key] == before[key], f"disable #{i} left {key}: {off[key]}"
             assert on[key] == first[key], f"enable #{i} changed {key}: {on[key]} != {first[key]}"
         assert report[f"enable_returned_{i}"] == PKG
