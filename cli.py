@@ -283,7 +283,15 @@ def _convert_for_analysis(video, landmarks=None, quality=None):
 
     info = probe_video(video)
     lm = lm_io.load_landmarks(landmarks, info.image_size) if landmarks else None
-    return pipeline.run_conversion(video, lm, video=info, quality=quality)
+    name = Path(video).name
+    if lm is None:          # (the same lines as convert's: a choice made for the user, a cut-off)
+        sys.stderr.write(f"{PROG}: {name}: no landmarks given, placing the face automatically "
+                         f"on frame 0\n")
+    result = pipeline.run_conversion(video, lm, video=info, quality=quality)
+    notice = result.early_end_notice()
+    if notice:
+        sys.stderr.write(f"{PROG}: {name}: {notice}\n")
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 import json
+import math
 import os
 from pathlib import Path
 import sys
@@ -103,6 +104,10 @@ def load_result(path) -> ResultSeries:
     if a.ndim != 2 or a.shape[1] != N_ACTUATORS:
         raise ResultError(f"result {path}: actuations have shape {a.shape}, expected (T, {N_ACTUATORS})")
     T = a.shape[0]
+    if T == 0:
+        raise ResultError(f"result {path} has no frames")
+    if not np.all(np.isfinite(a)):
+        raise ResultError(f"result {path}: actuations are not all finite numbers")
     frames = np.asarray(data.get("frames", np.arange(T)), dtype=np.int64).reshape(-1)
     meta = {}
     if "metadata_json" in data:
@@ -119,6 +124,10 @@ def load_result(path) -> ResultSeries:
         raise ResultError(f"result {path}: {T} frames of actuations but {frames.shape[0]} frame "
                           f"numbers and {ts.shape[0]} timestamps")
     disp = data.get("displacements")
+    if disp is not None and (disp.ndim != 3 or disp.shape[0] != T or disp.shape[2] != 3
+                             or not np.all(np.isfinite(disp))):
+        raise ResultError(f"result {path}: displacements have shape {disp.shape}, expected "
+                          f"({T}, vertices, 3) finite numbers")
     return ResultSeries(actuations=a, frames=frames, timestamps=_fix_timestamps(ts, frames, meta),
                         metadata=meta, displacements=disp, path=str(path))
 
@@ -228,6 +237,10 @@ def validate_db(db, source: str = "database") -> dict:
     """Check a database mapping; :class:`DatabaseError` with one line if it is unusable."""
     if not isinstance(db, dict) or db.get("format") != DB_FORMAT:
         raise DatabaseError(f"{source} is not a FACS+ expression database")
+    if db.get("format_version", DB_FORMAT_VERSION) != DB_FORMAT_VERSION:
+        raise DatabaseError(f"{source} has format version {db.get('format_version')!r}; this "
+                            f"FACS+ reads version {DB_FORMAT_VERSION}: rebuild it with "
+                            f"'facsplus train'")
     if str(db.get("model_version")) != MODEL_VERSION:
         raise DatabaseError(f"{source} was built for model version {db.get('model_version')!r}, "
                             f"but this FACS+ has model version {MODEL_VERSION!r}: rebuild it "
@@ -241,6 +254,15 @@ def validate_db(db, source: str = "database") -> dict:
         v = means.get(c)
         if not isinstance(v, list) or len(v) != opts.length:
             raise DatabaseError(f"{source}: class {c!r} has no mean feature of length {opts.length}")
+        if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
+            raise DatabaseError(f"{source}: class {c!r} has a mean feature that is not all numbers")
+    quality = db.get("quality")
+    if quality is not None:
+        from .pipeline import QUALITY_PRESETS
+
+        if quality not in QUALITY_PRESETS:
+            raise DatabaseError(f"{source} names an unknown analysis preset {quality!r} (expected "
+                                f"{' or '.join(QUALITY_PRESETS)})")
     return db
 
 
@@ -377,11 +399,17 @@ def read_training_list(list_csv) -> list[dict]:
     """Rows of a training list (columns ``video,landmarks,label,subject``; paths relative to it)."""
     path = Path(list_csv)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")      # (a spreadsheet's "CSV UTF-8" has a BOM)
     except OSError as exc:
         raise TrainingError(f"cannot read training list {path}: {exc.strerror or exc}", 3) from None
-    rows = list(csv.DictReader(text.splitlines()))
-    header = set(csv.DictReader(text.splitlines()).fieldnames or [])
+    except UnicodeDecodeError:
+        raise TrainingError(f"cannot read training list {path}: not UTF-8 text (save it as "
+                            f"CSV UTF-8)", 3) from None
+    reader = csv.DictReader(text.splitlines(), skipinitialspace=True)
+    if reader.fieldnames:
+        reader.fieldnames = [name.strip() for name in reader.fieldnames]
+    rows = list(reader)
+    header = set(reader.fieldnames or [])
     missing = [c for c in ("video", "landmarks", "label", "subject") if c not in header]
     if not text.strip():
         raise TrainingError(f"training list {path} is empty: expected a header "
@@ -410,11 +438,28 @@ def read_training_list(list_csv) -> list[dict]:
     return out
 
 
+def output_file_problem(path) -> str | None:
+    """Why ``path`` cannot take an output file (checked before long work, as ``convert`` does:
+    a folder, a folder that does not exist, one without write permission), else None."""
+    path = Path(path)
+    if path.is_dir():
+        return f"cannot write {path}: it is a folder; give a file name"
+    if not path.parent.is_dir():
+        return f"cannot write {path}: the folder {path.parent} does not exist"
+    if not os.access(path.parent, os.W_OK):
+        return f"cannot write {path}: permission denied"
+    return None
+
+
 def train_command(list_csv, out_db, *, convert: Callable | None = None, temporal: bool = False,
                   stdout=None, stderr=None) -> int:
     """``facsplus train LIST.csv -o DB.json``: returns the exit code; messages are one line each."""
     stdout = stdout or sys.stdout
     stderr = stderr or sys.stderr
+    problem = output_file_problem(out_db)
+    if problem:
+        print(f"facsplus train: {problem}", file=stderr)
+        return 5
     try:
         from .pipeline import analysis_quality
 
@@ -475,6 +520,9 @@ def recognize_command(path, *, landmarks=None, db=None, as_json: bool = False,
         from .pipeline import ANALYSIS_QUALITY
 
         database = load_db(db)
+        if landmarks and str(path).lower().endswith(".npz"):
+            print("facsplus recognize: note: --landmarks is not used: a result .npz holds its "
+                  "own placement", file=stderr)
         # Videos are converted with the preset the database was built with (like with like).
         quality = database.get("quality") or ANALYSIS_QUALITY
         series = _load_clip(str(path), landmarks, convert, quality)
@@ -515,6 +563,10 @@ def basis_command(results, out, *, modes: np.ndarray | None = None, k: int = 20,
 
     stdout = stdout or sys.stdout
     stderr = stderr or sys.stderr
+    problem = output_file_problem(out)
+    if problem:
+        print(f"facsplus basis: {problem}", file=stderr)
+        return 5
     try:
         if not results:
             raise ResultError("give at least one result .npz")

@@ -16,6 +16,7 @@ matplotlib is not available inside Blender, so :class:`Plot` is a small OpenCV p
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 import sys
 
@@ -586,9 +587,15 @@ def report_command(result, out_dir, *, U=None, vertices=None, db=None, stdout=No
 
     stdout = stdout or sys.stdout
     stderr = stderr or sys.stderr
+    created = not Path(out_dir).exists()
     try:
         notes: list[str] = []
-        files = report(result, out_dir, U=U, vertices=vertices, db=db, notes=notes)
+        try:
+            files = report(result, out_dir, U=U, vertices=vertices, db=db, notes=notes)
+        except BaseException:
+            if created:             # a failed report leaves no folder it made (nor part of one)
+                shutil.rmtree(out_dir, ignore_errors=True)
+            raise
     except (ResultError, DatabaseError) as exc:
         print(f"facsplus report: {exc}", file=stderr)
         return getattr(exc, "exit_code", 3) if isinstance(exc, DatabaseError) else 3

@@ -105,3 +105,15 @@ def test_deformation_bands_are_means_per_face_height():
     assert band.tolist() == [0, 0, 1, 1]
     mag = np.array([[1.0, 3.0, 10.0, 20.0]])
     np.testing.assert_allclose(rp._band_means(mag, band, 2), [[2.0], [15.0]])
+
+
+def test_a_failed_report_leaves_no_folder_it_made(tmp_path):
+    path, U, _ = _result_with_displacements(tmp_path)
+    missing_db = tmp_path / "no_db.json"        # fails after the folder is made
+    err = io.StringIO()
+    assert rp.report_command(path, tmp_path / "new" / "rep", U=U, db=missing_db, stderr=err) == 3
+    assert err.getvalue().count("\n") == 1 and not (tmp_path / "new" / "rep").exists()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    assert rp.report_command(path, tmp_path / "mine", U=U, db=missing_db, stderr=io.StringIO()) == 3
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"

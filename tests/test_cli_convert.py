@@ -201,6 +201,15 @@ def test_automatic_placement_says_so_even_when_quiet(main, smile_take, tmp_path,
                      "frame 0"]
 
 
+def test_recognize_says_what_convert_would_when_it_converts(main, smile_take, capfd):
+    video, _, _ = smile_take
+    assert main(["recognize", str(video), "--json"]) == 0
+    out, err = capfd.readouterr()
+    assert "events" in json.loads(out)
+    assert ("facsplus: take.mp4: no landmarks given, placing the face automatically on frame 0"
+            in err.splitlines())
+
+
 def test_no_face_without_landmarks_exit_4(main, tmp_path, capfd):
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 255, (120, 160, 3), dtype=np.uint8) for _ in range(4)]

@@ -314,3 +314,90 @@ def test_recognize_converts_videos_with_the_database_preset(subjects, tmp_path, 
     out, err = io.StringIO(), io.StringIO()
     assert rc.recognize_command(res, db=tmp_path / "db.json", stdout=out, stderr=err) == 0
     assert err.getvalue().count("\n") == 1 and "'accurate' analysis, this result with 'fast'" in err.getvalue()
+
+
+def test_a_database_of_another_format_or_with_unusable_means_is_refused(subjects, tmp_path):
+    db = rc.train(_samples(subjects[:1], takes=1))
+    for name, edit, message in (
+            ("v2", lambda d: d.__setitem__("format_version", 2), "format version 2"),
+            ("nan", lambda d: d["means"].__setitem__(d["classes"][0], [None] * len(
+                d["means"][d["classes"][0]])), "not all numbers"),
+            ("turbo", lambda d: d.__setitem__("quality", "turbo"), "unknown analysis preset 'turbo'")):
+        bad = json.loads(json.dumps(db))
+        edit(bad)
+        (tmp_path / f"{name}.json").write_text(json.dumps(bad))
+        with pytest.raises(rc.DatabaseError, match=message):
+            rc.load_db(tmp_path / f"{name}.json")
+    t, m = _measured(ss.make_clip(subjects[0], "smile"))
+    res = _write_result(tmp_path / "r.npz", m, t)
+    out, err = io.StringIO(), io.StringIO()
+    assert rc.recognize_command(res, db=tmp_path / "nan.json", as_json=True, stdout=out,
+                                stderr=err) == 2
+    assert out.getvalue() == "" and err.getvalue().count("\n") == 1
+
+
+def test_a_result_whose_arrays_do_not_fit_is_not_a_result(tmp_path):
+    T = 12
+    cases = {
+        "short_disp": dict(actuations=np.zeros((T, 36)), displacements=np.zeros((T - 2, 10, 3))),
+        "flat_disp": dict(actuations=np.zeros((T, 36)), displacements=np.zeros((T, 30))),
+        "no_frames": dict(actuations=np.zeros((0, 36))),
+        "nan": dict(actuations=np.full((T, 36), np.nan)),
+    }
+    for name, arrays in cases.items():
+        n = arrays["actuations"].shape[0]
+        _write_result(tmp_path / f"{name}.npz", arrays["actuations"], np.arange(n) / 30,
+                      displacements=arrays.get("displacements"))
+        with pytest.raises(rc.ResultError):
+            rc.load_result(tmp_path / f"{name}.npz")
+        err = io.StringIO()
+        assert rc.basis_command([tmp_path / f"{name}.npz"], tmp_path / "b.npz", stderr=err) == 3
+        assert err.getvalue().count("\n") == 1 and "Traceback" not in err.getvalue()
+    assert not (tmp_path / "b.npz").exists()
+
+
+def test_outputs_are_checked_before_any_clip_is_converted(subjects, tmp_path):
+    t, m = _measured(ss.make_clip(subjects[0], "smile"))
+    _write_result(tmp_path / "clip.npz", m, t)
+    (tmp_path / "list.csv").write_text("video,landmarks,label,subject\nclip.mp4,,smile,s1\n")
+    calls = []
+
+    def convert(*args):
+        calls.append(args)
+        raise AssertionError("converted before the output was checked")
+
+    (tmp_path / "a_folder").mkdir()
+    for out, message in ((tmp_path / "a_folder", "it is a folder"),
+                         (tmp_path / "missing" / "db.json", "does not exist")):
+        err = io.StringIO()
+        assert rc.train_command(tmp_path / "list.csv", out, convert=convert, stderr=err) == 5
+        assert message in err.getvalue() and err.getvalue().count("\n") == 1
+        err = io.StringIO()
+        assert rc.basis_command([tmp_path / "clip.npz"], out, stderr=err) == 5
+        assert message in err.getvalue()
+    assert calls == [] and not (tmp_path / "missing").exists()
+
+
+def test_training_lists_from_a_spreadsheet(subjects, tmp_path):
+    """Excel's "CSV UTF-8" starts with a BOM; hand-typed headers have spaces; Latin-1 is refused
+    with one line naming the list."""
+    t, m = _measured(ss.make_clip(subjects[0], "smile"))
+    _write_result(tmp_path / "clip.npz", m, t)
+    (tmp_path / "bom.csv").write_bytes("video, landmarks, label, subject\nclip.npz,,smile,s1\n"
+                                       .encode("utf-8-sig"))
+    rows = rc.read_training_list(tmp_path / "bom.csv")
+    assert [(r["label"], r["subject"]) for r in rows] == [("smile", "s1")]
+    (tmp_path / "latin.csv").write_bytes("video,landmarks,label,subject\nclip.npz,,smile,Jürgen\n"
+                                         .encode("latin-1"))
+    err = io.StringIO()
+    assert rc.train_command(tmp_path / "latin.csv", tmp_path / "db.json", stderr=err) == 3
+    assert f"cannot read training list {tmp_path / 'latin.csv'}: not UTF-8" in err.getvalue()
+
+
+def test_landmarks_given_with_a_result_are_said_to_be_unused(subjects, tmp_path):
+    t, m = _measured(ss.make_clip(subjects[0], "smile"))
+    res = _write_result(tmp_path / "r.npz", m, t)
+    out, err = io.StringIO(), io.StringIO()
+    assert rc.recognize_command(res, landmarks=tmp_path / "x.json", as_json=True, stdout=out,
+                                stderr=err) == 0
+    assert "--landmarks is not used" in err.getvalue() and json.loads(out.getvalue())["events"]
