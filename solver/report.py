@@ -576,6 +576,11 @@ def report(result, out_dir, *, U=None, vertices=None, db=None,
             "no expression event found" if not events else
             "no displacements in the result" if s.displacements is None else
             "the physics (static responses U) of the result's face model is unavailable") + ")")
+    # An earlier report into this folder may have had other events: its figures would read as
+    # this result's.  Only files of the report's own names go.
+    for stale in out.glob("deformation_*_*.png"):
+        if stale not in written:
+            stale.unlink()
     return written
 
 

@@ -117,3 +117,14 @@ def test_a_failed_report_leaves_no_folder_it_made(tmp_path):
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     assert rp.report_command(path, tmp_path / "mine", U=U, db=missing_db, stderr=io.StringIO()) == 3
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
+
+
+def test_a_report_into_an_earlier_reports_folder_leaves_none_of_its_figures(tmp_path):
+    path, U, _ = _result_with_displacements(tmp_path)
+    (tmp_path / "rep").mkdir()
+    (tmp_path / "rep" / "deformation_anger_2.png").write_bytes(b"an earlier report's")
+    (tmp_path / "rep" / "notes.txt").write_text("keep me")
+    out = io.StringIO()
+    assert rp.report_command(path, tmp_path / "rep", U=U, stdout=out, stderr=io.StringIO()) == 0
+    assert sorted(p.name for p in (tmp_path / "rep").iterdir()) == [
+        "deformation_smile_1.png", "features.png", "groups.png", "notes.txt"]
