@@ -224,6 +224,9 @@ def _convert(args) -> int:
         quality_preset()            # a bad $FACSPLUS_QUALITY is a usage error, before any work
     except QualityError as exc:
         raise UsageError(str(exc)) from None
+    threads = os.environ.get("FACSPLUS_THREADS")
+    if threads and not (threads.strip().isdigit() and int(threads) >= 1):
+        raise UsageError(f"FACSPLUS_THREADS={threads!r}: give a whole number of threads, 1 or more")
     for flag, value in (("--start", args.start), ("--end", args.end)):
         if value is not None and value < 0:
             raise UsageError(f"{flag} {value}: frames are numbered from 0")
@@ -236,29 +239,47 @@ def _convert(args) -> int:
                          "<stem>.landmarks.json beside each")
     if args.out_dir and not Path(args.out_dir).is_dir():
         return _fail(EXIT_OUTPUT, f"output folder does not exist: {args.out_dir}")
+    if several and not args.out_dir:
+        raise UsageError("several videos need --out-dir")
+    if several:
+        stems = [v.stem for v in videos]
+        same = sorted({s for s in stems if stems.count(s) > 1})
+        if same:
+            raise UsageError(f"several videos named {same[0]}.*: their outputs in --out-dir would "
+                             "overwrite each other")
+    # A batch goes on past a video that fails (each failure one line naming it) and exits with
+    # the first failure's code; an interrupt stops it.
+    first_failure = EXIT_OK
     for video in videos:
         if args.landmarks:
             lm_path = Path(args.landmarks)
         else:
             beside = video.with_name(f"{video.stem}.landmarks.json")
             lm_path = beside if several and beside.exists() else None
+        code, message = EXIT_OK, ""
         try:
             convert_one(video, lm_path, _targets(args, video, several), start=args.start,
                         end=args.end, quiet=args.quiet)
         except LandmarkFileError as exc:
-            return _fail(EXIT_INPUT, str(exc))
+            code, message = EXIT_INPUT, str(exc)
         except (LandmarkError, PlacementError) as exc:
-            return _fail(EXIT_USAGE, str(exc))
+            code, message = EXIT_USAGE, str(exc)
         except VideoError as exc:
-            return _fail(EXIT_INPUT, str(exc))
+            code, message = EXIT_INPUT, str(exc)
         except NoFaceError as exc:
-            return _fail(EXIT_NO_FACE, f"{video.name}: {exc}")
+            code, message = EXIT_NO_FACE, f"{video.name}: {exc}"
         except ConversionCancelled:
-            return _fail(EXIT_INTERRUPTED, "interrupted; nothing written")
+            return _fail(EXIT_INTERRUPTED, "interrupted; nothing written"
+                         + (f" for {video.name}" if several else ""))
         except OSError as exc:
             target = exc.filename or ""
-            return _fail(EXIT_OUTPUT, f"cannot write {target}: {exc.strerror or exc}".replace("  ", " "))
-    return EXIT_OK
+            code, message = EXIT_OUTPUT, f"cannot write {target}: {exc.strerror or exc}".replace("  ", " ")
+        if code != EXIT_OK:
+            if several and str(video) not in message and video.name not in message:
+                message = f"{video.name}: {message}"
+            _fail(code, message)
+            first_failure = first_failure or code
+    return first_failure
 
 
 def _analysis(args) -> int:

@@ -11,8 +11,11 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import tempfile
+import time
+import zipfile
 from pathlib import Path
 from typing import Callable
 
@@ -21,6 +24,11 @@ import numpy as np
 from . import MODEL_VERSION
 
 _default_dir: Path | None = None
+_log = logging.getLogger("facsplus")
+_unwritable_warned: set[str] = set()
+
+#: A temporary this old was left by a process that was killed (an atomic write takes seconds).
+STALE_TEMP_S = 3600.0
 
 
 def set_default_cache_dir(path: str | os.PathLike | None) -> None:
@@ -124,19 +132,51 @@ def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
         np.savez(f, **arrays)
 
 
+def sweep_stale_temps(folder: str | os.PathLike, pattern: str = ".*.tmp") -> None:
+    """Remove temporaries matching ``pattern`` in ``folder`` that a killed process left behind
+    (older than :data:`STALE_TEMP_S`; a live writer's are younger and stay)."""
+    now = time.time()
+    for tmp in Path(folder).glob(pattern):
+        try:
+            if now - tmp.stat().st_mtime > STALE_TEMP_S:
+                tmp.unlink()
+        except OSError:
+            pass
+
+
 def cached(kind: str, key: str, build: Callable[[], dict]) -> dict:
     """Return the arrays cached as ``<kind>-<key>.npz``, building and storing them if absent.
 
     ``build`` returns a dict of numpy arrays (scipy sparse matrices must be split by the caller).
-    A corrupt entry is rebuilt rather than trusted.
+    A corrupt entry (a truncated copy included) is rebuilt rather than trusted.  A cache folder
+    that cannot be written is worked around: the arrays are built each time, with one warning.
     """
-    path = cache_dir() / f"{kind}-{key[:32]}.npz"
-    if path.exists():
+    try:
+        folder = cache_dir()
+    except OSError as exc:
+        folder = None
+        _warn_unwritable(os.environ.get("FACSPLUS_CACHE_DIR") or _default_dir or "~/.cache", exc)
+    path = folder / f"{kind}-{key[:32]}.npz" if folder is not None else None
+    if path is not None and path.exists():
         try:
             with np.load(path, allow_pickle=False) as data:
                 return {k: data[k] for k in data.files}
-        except (OSError, ValueError, EOFError):
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
             pass
     arrays = build()
-    atomic_save_npz(path, **arrays)
+    if path is not None:
+        try:
+            sweep_stale_temps(folder)
+            atomic_save_npz(path, **arrays)
+        except OSError as exc:
+            _warn_unwritable(folder, exc)
     return arrays
+
+
+def _warn_unwritable(folder, exc: OSError) -> None:
+    if str(folder) in _unwritable_warned:
+        return
+    _unwritable_warned.add(str(folder))
+    _log.warning(f"facsplus: note: cannot write the cache folder {folder} "
+                 f"({exc.strerror or exc}); working without a cache, so the FEM matrices are "
+                 f"rebuilt on every run (set FACSPLUS_CACHE_DIR to a writable folder)")

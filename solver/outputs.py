@@ -6,6 +6,7 @@ beside its target; :class:`OutputSet` renames all of them only when every one ha
 from __future__ import annotations
 
 import errno
+import glob
 import io
 import json
 import os
@@ -14,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .actuators import ACTUATOR_IDS, ACTUATION_RANGE, AU_NAMES, LANDMARK_NAMES, au_intensities
-from .cache import mkstemp_default_mode
+from .cache import mkstemp_default_mode, sweep_stale_temps
 
 POSE_COLUMNS = ("pose_tx", "pose_ty", "pose_scale", "pose_roll")
 
@@ -110,7 +111,10 @@ class OutputSet:
 
     ``with OutputSet({"csv": "a.csv", ...}) as out: write_csv(out.temp("csv"), r)`` — on success
     every temporary is renamed onto its target; on any exception (``KeyboardInterrupt`` included)
-    all temporaries are removed and no target is touched.
+    all temporaries are removed and no target is touched.  Renames are one after another, so a
+    process killed between them (SIGKILL: no exception) can leave some targets renamed: the JSON
+    is renamed last, so where it is, the set is complete.  Temporaries such a kill left beside
+    a target are removed by a later run once they are stale (``cache.STALE_TEMP_S``).
     """
 
     def __init__(self, targets: dict[str, str | os.PathLike]):
@@ -125,6 +129,9 @@ class OutputSet:
             if target.is_dir():
                 raise IsADirectoryError(errno.EISDIR, "it is a folder; give a file name",
                                         str(target))
+            if target.parent.is_dir():
+                sweep_stale_temps(target.parent, f".{glob.escape(target.stem)}.*.tmp"
+                                                 f"{glob.escape(target.suffix)}")
             try:
                 fd, name = mkstemp_default_mode(prefix=f".{target.stem}.",
                                                 suffix=f".tmp{target.suffix}", dir=target.parent)
@@ -148,7 +155,7 @@ class OutputSet:
                 if os.path.abspath(str(exc.filename)) == os.path.abspath(tmp):
                     exc.filename = str(self.targets[kind])
         if exc_type is None:
-            for kind, tmp in self._temps.items():
+            for kind, tmp in sorted(self._temps.items(), key=lambda item: item[0] == "json"):
                 os.replace(tmp, self.targets[kind])
             self._temps.clear()
         else:

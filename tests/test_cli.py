@@ -159,3 +159,42 @@ def test_shell_entry_point_runs_the_same_code():
     proc = subprocess.run([str(ROOT / "facsplus"), "--version"], capture_output=True, text=True,
                           env={"FACSPLUS_PYTHON": sys.executable, "PATH": "/usr/bin:/bin"})
     assert proc.returncode == 0 and proc.stdout.startswith("facsplus 0.")
+
+
+def test_a_batch_goes_on_past_a_video_that_fails(main, capfd, clip, tmp_path):
+    import shutil
+
+    good = tmp_path / "in"
+    good.mkdir()
+    shutil.copy(clip, good / "first.mp4")
+    shutil.copy(clip, good / "third.mp4")
+    (good / "second.mp4").write_text("not a video\n" * 20)
+    for name in ("first", "third"):
+        _landmarks(good, None).rename(good / f"{name}.landmarks.json")
+    out = tmp_path / "out"
+    out.mkdir()
+    code, _, err = run(main, capfd, "convert", good / "first.mp4", good / "second.mp4",
+                       good / "third.mp4", "--out-dir", out, "--quiet")
+    assert code == 3
+    assert one_line(err) == f"facsplus: not a readable video: {good / 'second.mp4'}"
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        f"{stem}.{ext}" for stem in ("first", "third") for ext in ("blend", "csv", "json", "npz"))
+
+
+def test_a_batch_whose_outputs_would_collide_is_refused(main, capfd, clip, tmp_path):
+    import shutil
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for d in ("a", "b"):
+        shutil.copy(clip, tmp_path / d / "take.mp4")
+    code, _, err = run(main, capfd, "convert", tmp_path / "a" / "take.mp4",
+                       tmp_path / "b" / "take.mp4", "--out-dir", tmp_path)
+    assert code == 2 and "several videos named take.*" in one_line(err)
+
+
+@pytest.mark.parametrize("value", ["abc", "0", "-3"])
+def test_a_bad_thread_count_is_a_usage_error(main, capfd, clip, tmp_path, monkeypatch, value):
+    monkeypatch.setenv("FACSPLUS_THREADS", value)
+    code, _, err = run(main, capfd, "convert", clip, "--csv", tmp_path / "a.csv")
+    assert code == 2 and "FACSPLUS_THREADS" in one_line(err)

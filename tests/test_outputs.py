@@ -125,3 +125,29 @@ def test_atomic_open_leaves_the_target_whole_on_an_interrupt(tmp_path):
     with atomic_open(target, "w") as f:
         f.write("new\n")
     assert target.read_text() == "new\n" and [p.name for p in tmp_path.iterdir()] == ["db.json"]
+
+
+def test_a_killed_runs_temporaries_go_once_stale_and_the_json_is_renamed_last(tmp_path,
+                                                                              monkeypatch):
+    from solver import cache
+
+    old = tmp_path / ".take.abcd1234.tmp.csv"        # what a SIGKILLed run leaves
+    young = tmp_path / ".take.efgh5678.tmp.csv"      # a live run's, beside the same target
+    other = tmp_path / ".notes.tmp.csv"
+    for p in (old, young, other):
+        p.write_text("partial")
+    past = os.path.getmtime(old) - cache.STALE_TEMP_S - 60
+    os.utime(old, (past, past))
+    os.utime(other, (past, past))
+    order = []
+    real_replace = os.replace
+    monkeypatch.setattr(os, "replace", lambda a, b: (order.append(os.path.basename(b)),
+                                                     real_replace(a, b)))
+    targets = {"json": tmp_path / "take.json", "csv": tmp_path / "take.csv",
+               "result": tmp_path / "take.npz"}
+    with OutputSet(targets) as out:
+        out.check_writable()
+        for kind in targets:
+            out.temp(kind).write_text(kind)
+    assert order[-1] == "take.json" and sorted(order) == ["take.csv", "take.json", "take.npz"]
+    assert not old.exists() and young.exists() and other.exists()

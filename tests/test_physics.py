@@ -195,3 +195,39 @@ def test_unsupported_model_is_rejected(tmp_path, monkeypatch):
                      use_memory=False)
     assert not list(tmp_path.glob("physics-*"))               # nothing half-written
 
+
+
+def test_cache_rebuilds_a_truncated_entry_and_works_without_a_writable_folder(tmp_path,
+                                                                              monkeypatch, caplog):
+    """A partial copy of a shared cache (a zip cut short) is rebuilt, not an error on every run;
+    a cache folder that cannot be written costs time, not the run (one warning)."""
+    import logging
+
+    from solver import cache
+
+    monkeypatch.setenv("FACSPLUS_CACHE_DIR", str(tmp_path / "c"))
+    calls = []
+
+    def build():
+        calls.append(1)
+        return {"x": np.arange(100000.0)}
+
+    cache.cached("probe", "k" * 32, build)
+    entry = next((tmp_path / "c").glob("probe-*.npz"))
+    entry.write_bytes(entry.read_bytes()[: entry.stat().st_size // 2])
+    np.testing.assert_array_equal(cache.cached("probe", "k" * 32, build)["x"], np.arange(100000.0))
+    assert len(calls) == 2 and np.load(entry)["x"].size == 100000
+    stale = tmp_path / "c" / ".physics-x.npz.abcd.tmp"
+    stale.write_bytes(b"half")
+    past = stale.stat().st_mtime - cache.STALE_TEMP_S - 1
+    os.utime(stale, (past, past))
+    cache.cached("probe", "j" * 32, build)
+    assert not stale.exists()
+    (tmp_path / "a_file").write_text("")
+    monkeypatch.setenv("FACSPLUS_CACHE_DIR", str(tmp_path / "a_file" / "cache"))   # cannot exist
+    with caplog.at_level(logging.WARNING, logger="facsplus"):
+        for _ in range(2):
+            assert cache.cached("probe", "k" * 32, build)["x"].size == 100000
+    assert len(calls) == 5
+    notes = [r.getMessage() for r in caplog.records if "cannot write the cache folder" in r.getMessage()]
+    assert len(notes) == 1 and "FACSPLUS_CACHE_DIR" in notes[0]
