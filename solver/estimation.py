@@ -330,9 +330,10 @@ def _syrk(A: np.ndarray) -> np.ndarray:
 class ModalEstimator:
     """Figure 5-11 on a :class:`ReducedModel`: Kalman (a) + ZOH dynamics (b) + LQR tracking (c).
 
-    Call :meth:`step` once per frame with the measured x/y displacement ``y`` (m,) in mm of the rows
-    ``rows`` (indices into the 3n DOFs) and its information ``W`` as (n_v, 3) = (a, b, c) of each
-    vertex's 2×2 ``Λm⁻¹``; ``y=None`` (no measurement) predicts only (the estimate holds).
+    Call :meth:`step` once per frame with ``Cq`` (2v, k), the x/y rows of the basis at the v
+    measured vertices (the measurement matrix C of Eq. 5.5), the measured x/y displacements ``y``
+    (2v,) in mm, interleaved (x0, y0, x1, …), and their information ``W`` as (v, 3) = (a, b, c) of
+    each vertex's 2×2 ``Λm⁻¹``; ``y=None`` (no measurement) predicts only (the estimate holds).
     """
 
     def __init__(self, model: ReducedModel, dt: float, *, xy_rows: np.ndarray | None = None,
@@ -553,7 +554,8 @@ class ModalEstimator:
         return np.concatenate([self.model.S @ a_ff, self.Pi @ x[k:]])
 
     def control(self, x_est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(c) ``a = a_ff − 𝒢 (Xm − X_ref)``, clipped to the working range. Returns (a, a_unclipped)."""
+        """(c) ``a = a_ff − 𝒢 (Xm − X_ref)`` (the optimal regulator, Eq. 5.10–5.12: 𝒢 from the
+        steady-state Riccati solution), clipped to the working range. Returns (a, a_unclipped)."""
         k = self.model.k
         a_ff = self.feedforward(x_est[:k])
         a = a_ff - self.G @ (self.xm - self.reference(x_est, a_ff))
@@ -563,7 +565,8 @@ class ModalEstimator:
         return clipped, a
 
     def predict(self):
-        """(b) ``X̂⁻ = Ad X̂ + Bd a`` and ``P⁻ = Ad P Adᵀ + Λp`` (the dynamics loop).
+        """(b) ``X̂⁻ = Ad X̂ + Bd a`` and ``P⁻ = Ad P Adᵀ + Λp`` (the dynamics loop of Eq. 5.4,
+        discretised with zero-order hold at the frame interval).
 
         The modal system is diagonal, so ``Ad`` is four diagonal k×k blocks and ``Ad P Adᵀ`` is
         row/column scalings (O(k²) instead of O(k³)).
@@ -586,7 +589,8 @@ class ModalEstimator:
         self.P = 0.5 * (self.P + self.P.T)
 
     def correct(self, Cq: np.ndarray, y: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, float]:
-        """(a) information-form Kalman correction with a block-diagonal 2×2 ``Λm(t)``.
+        """(a) information-form Kalman correction with a block-diagonal 2×2 ``Λm(t)`` (Eq. 5.6–5.8,
+        with each frame's Λm(t) of Eq. 3.12–3.13 through 𝓜 as the measurement noise, §5.4).
 
         ``Cq`` (2v, k): x/y rows of the basis for the measured vertices, interleaved (x0, y0, x1, …);
         ``y`` (2v,) mm; ``W`` (v, 3) information (a, b, c).  Returns (innovation (2v,), NIS per DOF).
@@ -715,19 +719,47 @@ def _rot(deg):
     return np.array([[np.cos(t), np.sin(t)], [-np.sin(t), np.cos(t)]])
 
 
-def _as_gray_float(img, shape=None) -> np.ndarray:
+#: Frame types a tracker takes, and the grey level each one calls white.
+FRAME_WHITE = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0,
+               np.dtype(np.float32): 1.0, np.dtype(np.float64): 1.0}
+
+
+def check_frame(img) -> np.ndarray:
+    """A video frame as the tracker takes it, or one clear :class:`EstimationError`.
+
+    Grey (H, W) or (H, W, 1), or BGR (H, W, 3) as OpenCV decodes it; ``uint8``, ``uint16`` or
+    float in [0, 1] with no NaN (a float frame of 0..255 would otherwise read as almost black
+    and white, and every frame would fail).  Returned unconverted (the caller's resampling keeps
+    the frame's own type), a (H, W, 1) frame as (H, W).
+    """
     a = np.asarray(img)
-    if a.ndim == 3 and a.shape[2] == 3:
+    if a.dtype not in FRAME_WHITE:
+        raise EstimationError(f"a frame must be a uint8, uint16 or float image, got dtype {a.dtype}")
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)) or a.size == 0:
+        raise EstimationError(f"a frame must be a grey (H, W) or BGR (H, W, 3) image, got shape "
+                              f"{a.shape}")
+    if a.dtype.kind == "f":
+        if not np.all(np.isfinite(a)):
+            raise EstimationError("a frame has NaN or infinite grey levels")
+        if a.min() < 0.0 or a.max() > 1.0:
+            raise EstimationError(f"a float frame must hold grey levels in [0, 1], got "
+                                  f"{a.min():g}..{a.max():g} (divide 8-bit levels by 255)")
+    return a
+
+
+def _as_gray_float(img, shape=None) -> np.ndarray:
+    """:func:`check_frame`, then grey float32 in [0, 1] of the placement frame's ``shape``."""
+    a = check_frame(img)
+    white = FRAME_WHITE[a.dtype]
+    if a.ndim == 3:
         import cv2
-        a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
-    if a.ndim != 2:
-        raise EstimationError(f"frames must be 2-D grey images, got shape {a.shape}")
+        a = cv2.cvtColor(a if a.dtype != np.float64 else a.astype(np.float32), cv2.COLOR_BGR2GRAY)
     if shape is not None and a.shape != shape:
         raise EstimationError(f"frame is {a.shape[1]}x{a.shape[0]} but the placement frame was "
                               f"{shape[1]}x{shape[0]}")
-    if a.dtype == np.uint8:
-        return a.astype(np.float32) / 255.0
-    return np.clip(a.astype(np.float32), 0.0, 1.0)
+    return a.astype(np.float32) / np.float32(white) if white != 1.0 else a.astype(np.float32)
 
 
 def _flow_function():
@@ -876,6 +908,10 @@ class FaceTracker:
     ``step(gray, flow, cov)`` with a given prev→current flow integrates frame to frame instead.
     ``flow_function`` replaces :func:`solver.flow.estimate_flow` (same signature and returns), for
     diagnostics such as ``benchmarks/bench_roundtrip.py --reference-flow``.
+
+    Frames (``first_frame_gray`` and each :meth:`step`'s) are grey or BGR, ``uint8``, ``uint16`` or
+    float in [0, 1], all of the placement frame's size (:func:`check_frame`).  Run the loop inside
+    :class:`solver.pipeline.SingleThreadedTracking` for the command line's exact numbers.
     """
 
     def __init__(self, model, physics, placement, first_frame_gray, fps, *, flow_function=None, **options):
@@ -897,6 +933,9 @@ class FaceTracker:
         self.fps = float(fps)
         self.model, self.physics, self.placement = model, physics, placement
         self.ref = _as_gray_float(first_frame_gray)
+        if np.ptp(self.ref) < 2.0 / 255.0:
+            raise EstimationError("the placement frame is one flat grey level (a black or blank "
+                                  "frame): there is no face in it to track")
         if tuple(placement.image_size) != (self.ref.shape[1], self.ref.shape[0]):
             raise EstimationError(f"placement is for a {placement.image_size[0]}x{placement.image_size[1]}"
                                   f" image but the frame is {self.ref.shape[1]}x{self.ref.shape[0]}")
@@ -1647,10 +1686,11 @@ class WorkingScale:
 
     def frame(self, gray: np.ndarray) -> np.ndarray:
         """A video frame at the working resolution (area-averaged)."""
+        gray = check_frame(gray)
         if self.s == 1.0:
             return gray
         import cv2
-        out = cv2.resize(np.asarray(gray), None, fx=self.s, fy=self.s, interpolation=cv2.INTER_AREA)
+        out = cv2.resize(gray, None, fx=self.s, fy=self.s, interpolation=cv2.INTER_AREA)
         w, h = self.placement.image_size
         if out.shape[:2] != (h, w):
             raise EstimationError(f"frame is {gray.shape[1]}x{gray.shape[0]} but the placement frame was "

@@ -240,8 +240,14 @@ def _set_threads() -> None:
         cv2.setNumThreads(max(1, int(value)))
 
 
-class _SingleThreadedTracking:
+class SingleThreadedTracking:
     """Run the tracking loop with OpenBLAS and OpenCV on one thread, then restore both.
+
+    ``with SingleThreadedTracking(): tracker.step(...)`` is also how a caller of the streaming
+    API (:class:`solver.estimation.FaceTracker`) gets the command line's numbers: a BLAS summing
+    over two threads rounds differently, and the sparse feed-forward and the iterated passes
+    can carry a last-digit difference into another local solution (measured on the real laugh:
+    up to 0.04 in an actuation, 0.4 px in a landmark).
 
     The tracker's linear algebra is small (k = 56 … 112, 2254 × 56 products) and runs once or
     more per frame: a second BLAS thread only adds hand-off latency and competes with OpenCV's
@@ -409,7 +415,7 @@ def run_conversion(video_path, landmarks: LandmarkSet | None = None, start: int 
     tracker = None
     row = 0
     t_loop = time.perf_counter()
-    blas = _SingleThreadedTracking().__enter__()
+    blas = SingleThreadedTracking().__enter__()
     try:
         while True:
             if cancel is not None and cancel.is_set():

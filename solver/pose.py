@@ -153,8 +153,14 @@ def fit_similarity(src: np.ndarray, dst: np.ndarray, center=None, info=None, *, 
         of ``[[a, b], [b, c]]``.  Zero information drops a point.
     huber : float
         Huber threshold on the Mahalanobis residual (in σ units) for the IRLS re-weighting.
+    iterations : int
+        IRLS re-weighting passes at most (they stop early once the weights settle).
     ransac : bool
         Seed the IRLS with the inliers of a 2-point RANSAC (heavy outlier fractions).
+    ransac_thresh_px : float
+        A RANSAC hypothesis's inlier radius (px).
+    seed : int
+        The RANSAC sampler's seed (the fit is reproducible).
 
     Returns
     -------

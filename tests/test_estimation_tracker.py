@@ -406,6 +406,38 @@ def test_working_scale_reports_in_video_pixels(scene):
         ws.frame(big[:-4])
 
 
+def test_frames_of_every_documented_type_read_alike_and_others_are_one_clear_error(scene):
+    """uint8, uint16 and float [0, 1] frames of one image are one image to the tracker; a float
+    frame of 0..255, NaN, other types or shapes and a blank placement frame are refused with one
+    readable EstimationError before the tracker's state moves."""
+    from solver.estimation import WorkingScale
+
+    model, physics, placement, ref = scene
+    moved = _noisy(_rigid(ref, Pose(1.5, -1.0, 1.0, 0.5, center=(200.0, 200.0))),
+                   np.random.default_rng(4))
+    results = []
+    for as_type in (lambda g: g, lambda g: g.astype(np.uint16) * 257,
+                    lambda g: g.astype(np.float32) / 255, lambda g: (g / 255.0)[..., None]):
+        tr = FaceTracker(model, physics, placement, as_type(ref), 30.0, iterations=1)
+        results.append(tr.step(as_type(moved)))
+    for r in results[1:]:
+        assert np.abs(r.landmarks_px - results[0].landmarks_px).max() < 0.02
+    tr = FaceTracker(model, physics, placement, ref, 30.0, iterations=1)
+    nan = ref.astype(np.float32) / 255
+    nan[5, 5] = np.nan
+    for bad, message in ((ref.astype(np.float32), "in \\[0, 1\\], got 0..255"),
+                         (nan, "NaN"), (ref.astype(np.int64), "dtype int64"),
+                         (ref > 128, "dtype bool"), (ref[0], "shape"),
+                         (np.dstack([ref] * 4), "shape")):
+        with pytest.raises(EstimationError, match=message):
+            tr.step(bad)
+        with pytest.raises(EstimationError, match=message):
+            WorkingScale(placement, 200).frame(bad)
+    assert tr.frames == 0
+    with pytest.raises(EstimationError, match="one flat grey level"):
+        FaceTracker(model, physics, placement, np.zeros_like(ref), 30.0)
+
+
 def test_insertion_calibration_converges_to_the_shift_that_made_the_motion(scene):
     """``calibrate_insertions``: frames whose measured motion is exactly the responses of moved
     insertions, ``(U + ∂U/∂s · s*) a``, calibrate the shifts to ``s*`` and keep them there frame
@@ -433,3 +465,41 @@ def test_insertion_calibration_converges_to_the_shift_that_made_the_motion(scene
         tr._update_insertion_shift(a)
         np.testing.assert_allclose(tr.insertion_shift, true_shift, atol=2e-3, err_msg=f"frame {frame}")
     np.testing.assert_allclose(tr.muscle_responses @ a, U @ a, atol=1e-3)
+
+
+def test_the_readme_streaming_example_gives_the_command_lines_numbers(tmp_path, monkeypatch):
+    """README's "The streaming API" block, run as written on a clip made here (the video and
+    landmark names replaced), gives exactly ``run_conversion``'s actuations and landmarks."""
+    import re
+    from pathlib import Path
+
+    import cv2
+
+    from solver import roundtrip
+    from solver.landmarks import LandmarkSet, save_landmarks, load_landmarks
+    from solver.pipeline import run_conversion
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    code = re.search(r"<!-- streaming-api-example -->\n```python\n(.*?)```", readme, re.S).group(1)
+    model = generic_face()
+    placement = roundtrip.place_face(model, roundtrip.ASTRONAUT_LANDMARKS, roundtrip.ASTRONAUT_SIZE)
+    clip = roundtrip.make_clip("smile", roundtrip.astronaut_frame(), model, placement,
+                               face_physics(model), 25.0, frames=8, codec=False, head=False)
+    video = tmp_path / "clip.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 25.0,
+                             roundtrip.ASTRONAUT_SIZE)
+    for f in clip.frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    writer.release()
+    lm = tmp_path / "clip.landmarks.json"
+    save_landmarks(lm, LandmarkSet(0, roundtrip.ASTRONAUT_SIZE, dict(roundtrip.ASTRONAUT_LANDMARKS)))
+    code = code.replace('"take.mp4"', repr(str(video))).replace('"take.landmarks.json"', repr(str(lm)))
+    printed = []
+    namespace = {"print": lambda *args: printed.append(args)}
+    exec(compile(code, "README.md", "exec"), namespace)
+    reference = run_conversion(video, load_landmarks(lm, roundtrip.ASTRONAUT_SIZE), quality="fast")
+    assert [p[0] for p in printed] == list(reference.frames[1:])
+    r = namespace["r"]                       # the last frame's result
+    np.testing.assert_array_equal(r.actuations.astype(np.float32), reference.actuations[-1])
+    np.testing.assert_allclose(r.landmarks_px, reference.landmarks_px[-1], atol=1e-4)
+    assert all(p[-1] for p in printed)        # every frame tracked
