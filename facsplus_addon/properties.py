@@ -108,7 +108,7 @@ class FACSPLUS_AP_preferences(bpy.types.AddonPreferences):
     quality: bpy.props.EnumProperty(
         name="Analysis Quality", default="fast", update=_update,
         items=[("fast", "Fast", "One analysis-by-synthesis pass a frame; faces analysed at up to "
-                "200 px (over 60 frames/s on two cores)"),
+                "200 px (40–65 frames/s on two cores, by machine)"),
                ("accurate", "Accurate", "Up to four passes a frame; faces analysed at up to 320 px "
                 "(about 11 times slower, more precise on small or fast local motions)")],
         description="Speed against precision of Analyze ($FACSPLUS_QUALITY overrides it)")

@@ -5,7 +5,7 @@
                                                  [--reuse] [--figures DIR | --figures-only]
 
 The shipped database is ``--source pipeline`` (what ``auto`` picks when the pipeline works):
-200 conversions, about 14 minutes on 2 cores; ``--reuse`` takes stored conversions of identical
+200 conversions, about 50 minutes on a shared 2-core machine (the last rebuild); ``--reuse`` takes stored conversions of identical
 clips.
 
 Sources of the training actuations, best first (``auto`` takes the first one that works):
@@ -50,7 +50,7 @@ def subject_physics(subjects):
     return generic, own
 
 
-#: Rendered-clip size: small enough that 200 conversions take ~40 min on 2 cores (the first
+#: Rendered-clip size: small enough that 200 conversions take under an hour on 2 cores (the first
 #: builds also stayed below a since-fixed 32767-column remap limit of the tracker).
 RENDER_SIZE = (240, 240)
 
