@@ -139,16 +139,13 @@ def convert_one(video: Path, landmarks_path: Path | None, targets: dict[str, Pat
     info = probe_video(video)
     landmarks = lm_io.load_landmarks(landmarks_path, info.image_size) if landmarks_path else None
     if landmarks is None:       # (DESIGN.md: one line says so; not progress, so --quiet keeps it)
-        sys.stderr.write(f"{PROG}: {video.name}: no landmarks given, placing the face "
-                         f"automatically on frame {start or 0}\n")
+        _say_automatic_placement(video, start or 0)
     with outputs.OutputSet(targets) as out:
         out.check_writable()  # fail with exit 5 before the long work, not after it
         progress = _Progress(video.name, quiet)
         result = pipeline.run_conversion(video, landmarks, start, end, video=info, progress=progress)
         progress.finish()
-        notice = result.early_end_notice()
-        if notice:      # (not progress: shown with --quiet too)
-            sys.stderr.write(f"{PROG}: {video.name}: {notice}\n")
+        _say_early_end(video, result)      # (not progress: shown with --quiet too)
         timings = result.timings
         if "blend" in targets:
             t0 = time.perf_counter()
@@ -304,15 +301,22 @@ def _convert_for_analysis(video, landmarks=None, quality=None):
 
     info = probe_video(video)
     lm = lm_io.load_landmarks(landmarks, info.image_size) if landmarks else None
-    name = Path(video).name
     if lm is None:          # (the same lines as convert's: a choice made for the user, a cut-off)
-        sys.stderr.write(f"{PROG}: {name}: no landmarks given, placing the face automatically "
-                         f"on frame 0\n")
+        _say_automatic_placement(video, 0)
     result = pipeline.run_conversion(video, lm, video=info, quality=quality)
+    _say_early_end(video, result)
+    return result
+
+
+def _say_automatic_placement(video, frame: int) -> None:
+    sys.stderr.write(f"{PROG}: {Path(video).name}: no landmarks given, placing the face "
+                     f"automatically on frame {frame}\n")
+
+
+def _say_early_end(video, result) -> None:
     notice = result.early_end_notice()
     if notice:
-        sys.stderr.write(f"{PROG}: {name}: {notice}\n")
-    return result
+        sys.stderr.write(f"{PROG}: {Path(video).name}: {notice}\n")
 
 
 def main(argv: list[str] | None = None) -> int:

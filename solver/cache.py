@@ -37,14 +37,18 @@ def set_default_cache_dir(path: str | os.PathLike | None) -> None:
     _default_dir = Path(path) if path else None
 
 
-def cache_dir() -> Path:
+def _cache_folder() -> Path:
     env = os.environ.get("FACSPLUS_CACHE_DIR")
     if env:
-        path = Path(env)
-    elif _default_dir is not None:
-        path = _default_dir
-    else:
-        path = Path.home() / ".cache" / "facsplus"
+        return Path(env)
+    if _default_dir is not None:
+        return _default_dir
+    return Path.home() / ".cache" / "facsplus"
+
+
+def cache_dir() -> Path:
+    """The cache folder (module docstring), made if it does not exist."""
+    path = _cache_folder()
     path.mkdir(parents=True, exist_ok=True)
     return path
 
@@ -155,7 +159,7 @@ def cached(kind: str, key: str, build: Callable[[], dict]) -> dict:
         folder = cache_dir()
     except OSError as exc:
         folder = None
-        _warn_unwritable(os.environ.get("FACSPLUS_CACHE_DIR") or _default_dir or "~/.cache", exc)
+        _warn_unwritable(_cache_folder(), exc)
     path = folder / f"{kind}-{key[:32]}.npz" if folder is not None else None
     if path is not None and path.exists():
         try:
